@@ -1,0 +1,34 @@
+title: "MILO: Model-based Imitation Learning from Offline data"
+author: The milo_lite authors
+copyright: "2026"
+only_build_toc_files: true
+exclude_patterns: [".venv/*", "_build/*", "data/*", "results/*", "tests/*", "README.md", "**.ipynb_checkpoints"]
+
+execute:
+  execute_notebooks: force   # the library is the source: always re-run, never trust a cache
+  timeout: 900
+  allow_errors: false
+  stderr_output: remove-warn
+
+parse:
+  myst_enable_extensions: [amsmath, dollarmath, colon_fence, deflist]
+
+html:
+  use_repository_button: false
+  home_page_in_navbar: true
+
+latex:
+  latex_documents:
+    targetname: milo_book.tex
+
+sphinx:
+  extra_extensions:
+    - sphinx-mathjax-offline
+  config:
+    nb_merge_streams: true
+    numfig: true
+    math_numfig: true
+    numfig_secnum_depth: 1
+    suppress_warnings: ["mystnb.unknown_mime_type"]
+    nb_ipywidgets_js: {}   # no CDN scripts: the book must work offline (widgets need a kernel anyway)
+    html_show_copyright: false

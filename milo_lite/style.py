@@ -1,0 +1,70 @@
+"""One plotting style for the whole book: small figures, one palette, one label per method."""
+from __future__ import annotations
+
+import inspect
+
+import matplotlib as mpl
+import matplotlib.pyplot as plt
+
+METHOD_COLORS = {
+    "expert": "#000000",
+    "bc_expert": "#d62728",
+    "bc_offline_expert": "#ff7f0e",
+    "milo": "#1f77b4",
+    "milo_no_penalty": "#9467bd",
+    "bound": "#7f7f7f",
+}
+METHOD_LABELS = {
+    "expert": "expert",
+    "bc_expert": "BC (expert data)",
+    "bc_offline_expert": "BC (offline + expert)",
+    "milo": "MILO",
+    "milo_no_penalty": "MILO, no penalty",
+    "bound": "Theorem 1 bound",
+}
+
+RC = {
+    "figure.figsize": (3.6, 2.6),
+    "figure.dpi": 110,
+    "savefig.dpi": 150,
+    "savefig.bbox": "tight",
+    "font.size": 9,
+    "axes.titlesize": 9,
+    "axes.labelsize": 9,
+    "legend.fontsize": 7.5,
+    "legend.frameon": False,
+    "xtick.labelsize": 8,
+    "ytick.labelsize": 8,
+    "axes.spines.top": False,
+    "axes.spines.right": False,
+    "axes.grid": True,
+    "grid.alpha": 0.3,
+    "lines.linewidth": 1.6,
+    "lines.markersize": 4,
+}
+
+
+def use_style() -> None:
+    """Apply the book's matplotlib style (call once per notebook)."""
+    mpl.rcParams.update(RC)
+
+
+def subplots(ncols: int = 1, nrows: int = 1, width: float = 3.6, height: float = 2.6, **kw):
+    """Figure with panels of the book's default size."""
+    use_style()
+    return plt.subplots(nrows, ncols, figsize=(width * ncols, height * nrows), **kw)
+
+
+def color(method: str) -> str:
+    return METHOD_COLORS[method]
+
+
+def label(method: str) -> str:
+    return METHOD_LABELS[method]
+
+
+def show_source(obj):
+    """Display the source of a library object (the book never pastes library code)."""
+    from IPython.display import Code
+
+    return Code(inspect.getsource(obj), language="python")

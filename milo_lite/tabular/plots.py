@@ -1,0 +1,90 @@
+"""Figures of the tabular chapters (book style from :mod:`milo_lite.style`)."""
+from __future__ import annotations
+
+import numpy as np
+
+from .. import style
+from .experiments import METHODS
+
+
+def horizon_scaling(hs: dict, ax=None):
+    """Log-log suboptimality against H with the fitted slopes."""
+    if ax is None:
+        _, ax = style.subplots()
+    H = np.asarray(hs["horizons"], float)
+    for key, m in (("bc", "bc_expert"), ("milo", "milo")):
+        y = np.asarray(hs[key])
+        ax.plot(H, y, "o", color=style.color(m))
+        coef = np.polyfit(np.log(H), np.log(y), 1)
+        ax.plot(H, np.exp(np.polyval(coef, np.log(H))), "-", color=style.color(m),
+                label=f"{style.label(m)}: slope {coef[0]:.2f}")
+    ax.set_xscale("log", base=2)
+    ax.set_yscale("log")
+    ax.set_xlabel("horizon $H$")
+    ax.set_ylabel(r"$V^{\pi} - V^{\pi_e}$")
+    ax.legend()
+    return ax
+
+
+def methods_bar(res: dict, ax=None, title: str | None = None):
+    """Mean and standard deviation of each method's suboptimality."""
+    if ax is None:
+        _, ax = style.subplots()
+    x = np.arange(len(METHODS))
+    mean = [res[m]["mean"] for m in METHODS]
+    std = [res[m]["std"] for m in METHODS]
+    ax.bar(x, mean, yerr=std, capsize=3, color=[style.color(m) for m in METHODS])
+    ax.set_xticks(x, [style.label(m).replace(" (", "\n(") for m in METHODS], fontsize=7)
+    ax.set_ylabel(r"$V^{\pi} - V^{\pi_e}$")
+    ax.grid(axis="x", visible=False)
+    if title:
+        ax.set_title(title)
+    return ax
+
+
+def method_curves(xs, results: list, xlabel: str, ax=None, logx: bool = True):
+    """Each method's mean +- std against a swept quantity."""
+    if ax is None:
+        _, ax = style.subplots()
+    for m in METHODS:
+        mean = np.array([r[m]["mean"] for r in results])
+        std = np.array([r[m]["std"] for r in results])
+        ax.plot(xs, mean, "o-", color=style.color(m), label=style.label(m))
+        ax.fill_between(xs, mean - std, mean + std, color=style.color(m), alpha=0.15, lw=0)
+    if logx:
+        ax.set_xscale("log")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(r"$V^{\pi} - V^{\pi_e}$")
+    return ax
+
+
+def against_bound(x, sweep: dict, xlabel: str, ax=None, logx: bool = False):
+    """Measured MILO suboptimality beside Theorem 1's bound and its two terms."""
+    if ax is None:
+        _, ax = style.subplots()
+    mean, std = np.asarray(sweep["milo"]), np.asarray(sweep["milo_std"])
+    ax.plot(x, sweep["bound"], "s-", color=style.color("bound"), label=r"bound $\mathrm{Err}_o+\mathrm{Err}_e$")
+    ax.plot(x, sweep["err_o"], ":", color=style.color("bound"), label=r"$\mathrm{Err}_o$")
+    ax.plot(x, sweep["err_e"], "--", color=style.color("bound"), label=r"$\mathrm{Err}_e$")
+    ax.errorbar(x, mean, yerr=std, fmt="o-", color=style.color("milo"), capsize=3, label="MILO, measured")
+    if logx:
+        ax.set_xscale("log")
+    ax.set_yscale("symlog", linthresh=0.05)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(r"$V^{\pi} - V^{\pi_e}$")
+    return ax
+
+
+def solver_gap(curve: dict, ax=None):
+    """Objective gap of the game's iterates to the LP optimum."""
+    if ax is None:
+        _, ax = style.subplots()
+    it = np.asarray(curve["iteration"])
+    for key, lab, ls in (("last_iterate_gap", "last iterate", "-"), ("average_gap", "weighted average", "--")):
+        ax.plot(it, np.maximum(np.asarray(curve[key]), 1e-12), ls, color=style.color("milo"), label=lab)
+    ax.axhline(1e-3, color=style.color("bound"), lw=0.8, ls=":", label="$10^{-3}$")
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("objective gap to LP optimum")
+    ax.legend()
+    return ax

@@ -1,0 +1,90 @@
+"""Seeding, provenance and atomic result files."""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import random
+import sys
+import tempfile
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+
+def seed_everything(seed: int) -> np.random.Generator:
+    """Seed Python, NumPy and (if installed) torch; return a fresh ``np.random.Generator``.
+
+    Library functions never touch global state: they take the returned
+    generator (or one derived from it) as an explicit ``rng`` argument.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    seed = int(seed)
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    try:
+        import torch
+    except ImportError:  # torch is only needed by the neural chapters
+        pass
+    else:
+        torch.manual_seed(seed)
+    return np.random.default_rng(seed)
+
+
+def versions() -> dict:
+    """Versions of Python and the libraries a result depends on."""
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for pkg in ("milo_lite", "numpy", "scipy", "torch", "mujoco", "gymnasium"):
+        try:
+            out[pkg] = metadata.version(pkg)
+        except metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def command_line() -> str:
+    """The command that started this process, as it could be typed again."""
+    argv = [Path(sys.argv[0]).as_posix()] + sys.argv[1:]
+    return " ".join(["python"] + argv)
+
+
+def _to_builtin(x):
+    if isinstance(x, dict):
+        return {str(k): _to_builtin(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_to_builtin(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return _to_builtin(x.tolist())
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+def write_json_atomic(path, data: dict) -> Path:
+    """Write JSON to ``path`` via a temporary file and a rename: never a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(_to_builtin(data), fh, indent=2, allow_nan=True)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def read_json(path) -> dict:
+    path = Path(path)
+    try:
+        with open(path) as fh:
+            return json.load(fh)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"result file {path} does not exist") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"result file {path} is not valid JSON: {e}") from None

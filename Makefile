@@ -24,30 +24,39 @@ install: $(STAMP)
 
 # Rendered book, notebooks executed (smoke preset unless MILO_PRESET says otherwise).
 book: install
-	$(VENV)/bin/jupyter-book build . --path-output . --all -W -n --keep-going
-	@echo "open _build/html/index.html"
+	MILO_BOOK_BUILD=1 $(VENV)/bin/jupyter-book build . --all -W -n --keep-going
+	@echo "Book: _build/html/index.html"
 
 unit: install
 	$(PY) -m pytest tests -q
 
+# Every notebook executed in a fresh kernel; --nbval-lax checks that no cell fails.
 notebooks: install
 	$(PY) -m pytest --nbval-lax --nbval-current-env --nbval-cell-timeout=900 -p no:cacheprovider book -q
 
-# Structure check: toc, cross-references and files, without executing.
+# Structure check without execution, warnings as errors: a broken cross-reference,
+# missing file or bad toc fails here.
+# Without execution there are no glued numbers and no output figures, so exactly those two
+# warning types are silenced here; tests/test_repo.py checks that every glue key and figure
+# reference is defined in its notebook.  (The generated config sits beside _config.yml
+# because its paths are relative to it.)
 book-check: install
-	$(VENV)/bin/jupyter-book build . --path-output _build/check --all -W -n --keep-going \
-	    --config _config.yml --toc _toc.yml --builder html -q 2>&1 | tee _build_check.log; \
-	    status=$${PIPESTATUS[0]}; rm -f _build_check.log; exit $$status
+	sed -e 's/^  execute_notebooks: .*/  execute_notebooks: "off"/' \
+	    -e 's/^    suppress_warnings: \[/    suppress_warnings: ["mystnb.glue", "ref.numref", /' \
+	    _config.yml > .config_noexec.yml
+	$(VENV)/bin/jupyter-book build . --config .config_noexec.yml --path-output _build/check \
+	    --all -W -n --keep-going; status=$$?; rm -f .config_noexec.yml; exit $$status
 
-test: unit notebooks book-check-noexec
+test: unit notebooks book-check
 
-book-check-noexec: install
-	MILO_BOOK_EXECUTE=off $(VENV)/bin/jupyter-book build . --path-output _build/check --all -W -n --keep-going \
-	    --config _config_noexec.yml
-
+# Headless Chromium over the built book (run `make book` first); not part of CI.
 render-check: install
-	$(PY) tools/render_check.py _build/html _build/screenshots
+	command -v chromium >/dev/null && command -v chromedriver >/dev/null || \
+	    (apt-get update && apt-get install -y chromium chromium-driver)
+	$(PY) -m pip install --quiet -e ".[render]"
+	$(PY) tests/render_check.py _build/html _build/screenshots
 
+# The committed tabular results of a preset: make tabular-results MILO_PRESET=cpu
 tabular-results: install
 	$(PY) data_scripts/tabular_experiments.py --preset $(MILO_PRESET) --out results/tabular/$(MILO_PRESET).json
 

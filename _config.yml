@@ -2,7 +2,7 @@ title: "MILO: Model-based Imitation Learning from Offline data"
 author: The milo_lite authors
 copyright: "2026"
 only_build_toc_files: true
-exclude_patterns: [".venv/*", "_build/*", "data/*", "results/*", "tests/*", "README.md", "**.ipynb_checkpoints"]
+exclude_patterns: [".venv/*", "_build/*", "data/*", "results/*", "tests/*", "README.md", ".pytest_cache/*", "**.ipynb_checkpoints"]
 
 execute:
   execute_notebooks: force   # the library is the source: always re-run, never trust a cache
@@ -14,6 +14,7 @@ parse:
   myst_enable_extensions: [amsmath, dollarmath, colon_fence, deflist]
 
 html:
+  favicon: book/_static/favicon.png
   use_repository_button: false
   home_page_in_navbar: true
 
@@ -23,8 +24,12 @@ latex:
 
 sphinx:
   extra_extensions:
-    - sphinx-mathjax-offline
+    - sphinx-mathjax-offline   # MathJax served from the book itself: math renders without network
+  local_extensions:
+    offline_fixes: book/_ext
   config:
+    html_context:
+      default_mode: light
     nb_merge_streams: true
     numfig: true
     math_numfig: true

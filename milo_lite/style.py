@@ -23,6 +23,13 @@ METHOD_LABELS = {
     "bound": "Theorem 1 bound",
 }
 
+METHOD_SHORT = {
+    "bc_expert": "BC\nexpert",
+    "bc_offline_expert": "BC\noffline+expert",
+    "milo": "MILO",
+    "milo_no_penalty": "MILO\nno penalty",
+}
+
 RC = {
     "figure.figsize": (3.6, 2.6),
     "figure.dpi": 110,
@@ -59,8 +66,8 @@ def color(method: str) -> str:
     return METHOD_COLORS[method]
 
 
-def label(method: str) -> str:
-    return METHOD_LABELS[method]
+def label(method: str, short: bool = False) -> str:
+    return METHOD_SHORT[method] if short else METHOD_LABELS[method]
 
 
 def show_source(obj):

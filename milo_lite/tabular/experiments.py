@@ -256,7 +256,8 @@ def solver_agreement(cfg: TabularConfig, record_every: int = 10) -> dict:
         gaps.append(game.objective - lp.objective)
         if curve is None:
             curve = {"iteration": game.history["iteration"],
-                     "last_iterate_gap": game.history["last_iterate"] - lp.objective,
+                     "iterate_gap": game.history["objective"] - lp.objective,
+                     "best_gap": game.history["best"] - lp.objective,
                      "average_gap": game.history["average"] - lp.objective}
     return {"max_abs_objective_gap": float(np.max(np.abs(gaps))), "gaps": gaps,
             "curve_seed0": curve, "iterations": cfg.game_iters}

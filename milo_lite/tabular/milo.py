@@ -109,18 +109,21 @@ class GameResult:
 
 
 def solve_game(model_mdp: TabularMDP, b: np.ndarray, d_e: np.ndarray, iters: int = 1000,
-               eta: float = 30.0, pi0: np.ndarray | None = None, record_every: int = 1,
-               progress: bool = False) -> GameResult:
+               eta: float = 30.0, patience: int = 50, pi0: np.ndarray | None = None,
+               record_every: int = 1, progress: bool = False) -> GameResult:
     """Best-response f, then a mirror-descent (softmax NPG) step against f + b in P_hat.
 
-    Iteration k:  f_k = 1[d^{pi_k} > d_e];  pi_{k+1}(.|s) ∝ pi_k(.|s) exp(-alpha Q_t^{pi_k}(s, .)),
-    with Q computed in P_hat for the cost f_k + b, and a constant step
-    alpha = eta / (H (1 + max b)), i.e. eta in units of the largest possible Q.
-    For a tabular softmax policy the natural-gradient step is exactly this
-    multiplicative update.  Two candidates are kept: the last iterate and the
-    k-weighted mixture of the iterates (realised as one non-stationary policy
-    through its averaged occupancy); the one with the lower objective in the
-    model is returned.  Both are computable without the true MDP.
+    Iteration k:  f_k = 1[d^{pi_k} > d_e];  pi_{k+1}(.|s) ∝ pi_k(.|s) exp(-alpha_k Q_t^{pi_k}(s, .)),
+    with Q computed in P_hat for the cost f_k + b.  For a tabular softmax policy the
+    natural-gradient step is exactly this multiplicative update.
+
+    Step size: alpha = eta / (H (1 + max b)) (eta in units of the largest possible Q),
+    halved whenever the objective has not improved for ``patience`` iterations.  The
+    objective is piecewise linear, so a constant step ends in oscillation around the
+    kinks; geometrically decaying steps are the standard cure for such sharp problems.
+    Returned: the better, by the objective in the model (never the true MDP), of the
+    best iterate and the k-weighted mixture of the iterates (realised as one
+    non-stationary policy through its averaged occupancy).
     """
     H, S, A = model_mdp.H, model_mdp.S, model_mdp.A
     b = np.broadcast_to(np.asarray(b, float), (S, A))
@@ -128,8 +131,9 @@ def solve_game(model_mdp: TabularMDP, b: np.ndarray, d_e: np.ndarray, iters: int
         raise ValueError(f"iters must be >= 1, got {iters}")
     pi = uniform_policy(H, S, A) if pi0 is None else as_policy(pi0, H, S, A).copy()
     alpha = eta / (H * (1.0 + b.max()))
+    best, best_pi, stall = np.inf, pi, 0
     d_sum, w_sum = np.zeros((H, S, A)), 0.0
-    hist = {"iteration": [], "last_iterate": [], "average": []}
+    hist = {"iteration": [], "objective": [], "best": [], "average": []}
     it = range(1, iters + 1)
     if progress:
         from tqdm.auto import tqdm
@@ -138,11 +142,19 @@ def solve_game(model_mdp: TabularMDP, b: np.ndarray, d_e: np.ndarray, iters: int
         d = occupancy(model_mdp, pi)
         dbar = d.mean(axis=0)
         f = best_response(dbar, d_e)                           # max player: best response
+        obj = float((dbar * b).sum() + np.clip(dbar - d_e, 0, None).sum())
+        if obj < best - 1e-12:
+            best, best_pi, stall = obj, pi, 0
+        else:
+            stall += 1
+            if stall >= patience:
+                alpha, stall = alpha / 2, 0
         d_sum += k * d
         w_sum += k
         if k % record_every == 0 or k == iters:
             hist["iteration"].append(k)
-            hist["last_iterate"].append(float((dbar * b).sum() + np.clip(dbar - d_e, 0, None).sum()))
+            hist["objective"].append(obj)
+            hist["best"].append(best)
             hist["average"].append(milo_objective(model_mdp, policy_from_occupancy(d_sum / w_sum), b, d_e))
         if k == iters:
             break
@@ -151,7 +163,7 @@ def solve_game(model_mdp: TabularMDP, b: np.ndarray, d_e: np.ndarray, iters: int
         logits -= logits.max(axis=-1, keepdims=True)
         pi = np.exp(logits)
         pi /= pi.sum(axis=-1, keepdims=True)
-    candidates = [pi, policy_from_occupancy(d_sum / w_sum)]
-    objs = [milo_objective(model_mdp, p, b, d_e) for p in candidates]
-    i = int(np.argmin(objs))
-    return GameResult(candidates[i], objs[i], {k: np.asarray(v) for k, v in hist.items()})
+    avg = policy_from_occupancy(d_sum / w_sum)
+    avg_obj = milo_objective(model_mdp, avg, b, d_e)
+    pol, val = (best_pi, best) if best <= avg_obj else (avg, avg_obj)
+    return GameResult(pol, float(val), {k: np.asarray(v) for k, v in hist.items()})

@@ -34,7 +34,7 @@ def methods_bar(res: dict, ax=None, title: str | None = None):
     mean = [res[m]["mean"] for m in METHODS]
     std = [res[m]["std"] for m in METHODS]
     ax.bar(x, mean, yerr=std, capsize=3, color=[style.color(m) for m in METHODS])
-    ax.set_xticks(x, [style.label(m).replace(" (", "\n(") for m in METHODS], fontsize=7)
+    ax.set_xticks(x, [style.label(m, short=True) for m in METHODS], fontsize=7)
     ax.set_ylabel(r"$V^{\pi} - V^{\pi_e}$")
     ax.grid(axis="x", visible=False)
     if title:
@@ -66,10 +66,12 @@ def against_bound(x, sweep: dict, xlabel: str, ax=None, logx: bool = False):
     ax.plot(x, sweep["bound"], "s-", color=style.color("bound"), label=r"bound $\mathrm{Err}_o+\mathrm{Err}_e$")
     ax.plot(x, sweep["err_o"], ":", color=style.color("bound"), label=r"$\mathrm{Err}_o$")
     ax.plot(x, sweep["err_e"], "--", color=style.color("bound"), label=r"$\mathrm{Err}_e$")
-    ax.errorbar(x, mean, yerr=std, fmt="o-", color=style.color("milo"), capsize=3, label="MILO, measured")
+    yerr = np.vstack([np.minimum(std, mean), std])  # a suboptimality is >= 0
+    ax.errorbar(x, mean, yerr=yerr, fmt="o-", color=style.color("milo"), capsize=3, label="MILO, measured")
     if logx:
         ax.set_xscale("log")
-    ax.set_yscale("symlog", linthresh=0.05)
+    ax.set_yscale("symlog", linthresh=0.1)
+    ax.set_ylim(bottom=0)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(r"$V^{\pi} - V^{\pi_e}$")
     return ax
@@ -80,8 +82,9 @@ def solver_gap(curve: dict, ax=None):
     if ax is None:
         _, ax = style.subplots()
     it = np.asarray(curve["iteration"])
-    for key, lab, ls in (("last_iterate_gap", "last iterate", "-"), ("average_gap", "weighted average", "--")):
-        ax.plot(it, np.maximum(np.asarray(curve[key]), 1e-12), ls, color=style.color("milo"), label=lab)
+    for key, lab, ls, a in (("iterate_gap", "iterate", "-", 0.35), ("best_gap", "best iterate", "-", 1.0),
+                            ("average_gap", "weighted average", "--", 1.0)):
+        ax.plot(it, np.maximum(np.asarray(curve[key]), 1e-12), ls, color=style.color("milo"), alpha=a, label=lab)
     ax.axhline(1e-3, color=style.color("bound"), lw=0.8, ls=":", label="$10^{-3}$")
     ax.set_yscale("log")
     ax.set_xlabel("iteration")

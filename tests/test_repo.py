@@ -1,0 +1,78 @@
+"""Project rules that a unit test can enforce."""
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from milo_lite import get_preset, seed_everything
+from milo_lite.utils import read_json, write_json_atomic
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.parametrize("nb", sorted((ROOT / "book").glob("*.ipynb")), ids=lambda p: p.name)
+def test_notebooks_are_committed_without_outputs(nb):
+    cells = json.loads(nb.read_text())["cells"]
+    dirty = [i for i, c in enumerate(cells) if c["cell_type"] == "code" and (c.get("outputs") or c.get("execution_count"))]
+    assert not dirty, f"{nb.name}: cells {dirty} have outputs or execution counts; clear them before committing"
+
+
+def test_every_notebook_is_in_the_toc():
+    toc = (ROOT / "_toc.yml").read_text()
+    for nb in (ROOT / "book").glob("*.ipynb"):
+        assert f"book/{nb.stem}" in toc, f"{nb.name} is not in _toc.yml"
+
+
+def test_presets(monkeypatch):
+    monkeypatch.delenv("MILO_PRESET", raising=False)
+    assert get_preset() == "smoke"
+    monkeypatch.setenv("MILO_PRESET", "cpu")
+    assert get_preset() == "cpu"
+    monkeypatch.setenv("MILO_PRESET", "gpu-please")
+    with pytest.raises(ValueError, match="unknown preset 'gpu-please'"):
+        get_preset()
+
+
+def test_seed_everything_is_reproducible():
+    a = seed_everything(3).random(5)
+    b = seed_everything(3).random(5)
+    assert np.array_equal(a, b)
+    with pytest.raises(ValueError, match="seed"):
+        seed_everything(-1)
+
+
+def test_write_json_atomic_roundtrip_and_no_partial_file(tmp_path):
+    p = write_json_atomic(tmp_path / "r" / "x.json", {"a": np.float64(1.5), "b": np.arange(3)})
+    assert read_json(p) == {"a": 1.5, "b": [0, 1, 2]}
+    with pytest.raises(TypeError):
+        write_json_atomic(tmp_path / "r" / "x.json", {"bad": object()})
+    assert read_json(p) == {"a": 1.5, "b": [0, 1, 2]}      # the old file survives a failed write
+    assert os.listdir(tmp_path / "r") == ["x.json"]         # and no temporary file is left behind
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        read_json(tmp_path / "missing.json")
+
+
+def _notebook_parts(nb):
+    cells = json.loads(nb.read_text())["cells"]
+    md = "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "markdown")
+    code = "\n".join("".join(c["source"]) for c in cells if c["cell_type"] == "code")
+    figs = {c["metadata"]["mystnb"]["figure"]["name"] for c in cells
+            if c["cell_type"] == "code" and "figure" in c.get("metadata", {}).get("mystnb", {})}
+    return md, code, figs
+
+
+@pytest.mark.parametrize("nb", sorted((ROOT / "book").glob("*.ipynb")), ids=lambda p: p.name)
+def test_glue_keys_and_figure_references_are_defined(nb):
+    """The no-execution book check cannot see glued values or output figures; this test does."""
+    import re
+    md, code, figs = _notebook_parts(nb)
+    from milo_lite.tabular.experiments import METHODS
+    glued = set()
+    for k in re.findall(r'glue\(f?"([^"]+)"', code):
+        glued |= {k.replace("{m}", m) for m in METHODS} if "{m}" in k else {k}
+    for key in re.findall(r"\{glue:text\}`([A-Za-z0-9_]+)", md):
+        assert key in glued, f"{nb.name}: glue key {key!r} is used in the text but never glued"
+    for ref in re.findall(r"\{numref\}`([^`]+)`", md):
+        assert ref in figs, f"{nb.name}: {{numref}} `{ref}` names no figure of this notebook ({sorted(figs)})"

@@ -12,7 +12,7 @@ import numpy as np
 from ..presets import get_preset
 from .baselines import behaviour_cloning
 from .bounds import log_card_indicator_class, theorem1_bound
-from .mdp import (average_occupancy, behaviour_distribution, concentrability, evaluate,
+from .mdp import (average_occupancy, behaviour_distribution, concentrability, evaluate, occupancy,
                   sample_expert_data, sample_offline_counts)
 from .milo import empirical_distribution, solve_game, solve_lp
 from .model import EmpiricalModel, l1_model_error, penalty
@@ -84,6 +84,21 @@ def fit_policy(problem: Problem, method: str) -> np.ndarray:
         a = np.concatenate([problem.expert_a, np.repeat(oa_, reps)])
         return behaviour_cloning(mdp.S, mdp.A, mdp.H, s, a)
     raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
+
+
+def loss_by_step(problem: Problem, pi: np.ndarray) -> np.ndarray:
+    """Expected cost at each step minus the expert's, shape (H,); sums to the suboptimality."""
+    mdp = problem.mdp
+    step = lambda p: (occupancy(mdp, p) * mdp.cost).sum(axis=(1, 2))
+    return step(pi) - step(problem.world.expert_policy())
+
+
+def trap_probability(problem: Problem, pi: np.ndarray) -> float:
+    """Probability that an episode takes a trap action (then stays in B)."""
+    w = problem.world
+    d = occupancy(w.mdp, pi)
+    g = w.good
+    return float(sum(d[:, g, w.roles[g, j]].sum() for j in range(2, w.roles.shape[1])))
 
 
 def suboptimality(problem: Problem, pi: np.ndarray) -> float:
@@ -187,7 +202,8 @@ def partial_coverage(cfg: TabularConfig, n_o: int | None = None, n_e: int | None
     """Chapter 3: the four methods under partial coverage (trap never in the data)."""
     seeds = cfg.seeds if seeds is None else seeds
     vals = {m: [] for m in METHODS}
-    C = []
+    p_trap = {m: [] for m in METHODS}
+    C, last_share = [], []
     for seed in seeds:
         pb = make_problem(seed, n_good=cfg.pc_n_good, H=cfg.pc_H,
                           n_e=cfg.pc_n_e if n_e is None else n_e,
@@ -196,10 +212,17 @@ def partial_coverage(cfg: TabularConfig, n_o: int | None = None, n_e: int | None
                           p_expert=cfg.pc_p_expert if p_expert is None else p_expert,
                           sigma_form=cfg.sigma_form)
         for m in METHODS:
-            vals[m].append(suboptimality(pb, fit_policy(pb, m)))
+            pi = fit_policy(pb, m)
+            vals[m].append(suboptimality(pb, pi))
+            p_trap[m].append(trap_probability(pb, pi))
+            if m == "milo":
+                steps = loss_by_step(pb, pi)
+                last_share.append(steps[-1] / steps.sum() if steps.sum() > 1e-12 else 0.0)
         C.append(concentrability(average_occupancy(pb.mdp, pb.world.expert_policy()), pb.rho))
     out = {m: _mean_std(v) for m, v in vals.items()}
     out["C_pie"] = float(np.mean(C))
+    out["p_trap"] = {m: float(np.mean(v)) for m, v in p_trap.items()}
+    out["milo_last_step_share"] = float(np.mean(last_share))
     out["per_seed"] = {m: v for m, v in vals.items()}
     return out
 

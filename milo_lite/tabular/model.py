@@ -83,17 +83,18 @@ class EmpiricalModel:
             raise ValueError(f"model is {(self.S, self.A)}, MDP is {(like.S, like.A)}")
         return like.with_kernel(self.P_hat, substochastic=True)
 
-    def sigma(self, delta: float = 0.1, form: str = "paper") -> np.ndarray:
+    def sigma(self, delta: float = 0.1, form: str = "hoeffding") -> np.ndarray:
         """The uncertainty sigma(s, a), shape (S, A).
 
-        ``form="paper"``: Example 1 exactly,
+        ``form="paper"``: Example 1 exactly as printed,
             sqrt((|S| log 2 + log(2|S||A|/delta)) / (2 (N + lambda))) + lambda / (N + lambda).
         ``form="hoeffding"``: the same with the constant the concentration argument gives,
             sqrt(2 (|S| log 2 + log(2|S||A|/delta)) / (N + lambda)) + lambda / (N + lambda).
         ||p_hat - p||_1 = max_{g in {-1,1}^S} <g, p_hat - p> is a mean of N terms of range 2,
         so Hoeffding and a union bound over the 2^|S| sign vectors and the |S||A| pairs give
         exp(-N eps^2 / 2) per vector, not exp(-2 N eps^2): the paper's first term is too small
-        by a factor of 2, and its sigma is not calibrated (chapter 3 measures this).
+        by a factor of 2, and its sigma is not calibrated (chapter 3 measures this).  The
+        default is the calibrated form, which pessimism and Theorem 1 rest on.
         """
         if not 0 < delta < 1:
             raise ValueError(f"delta must lie in (0, 1), got {delta}")

@@ -22,9 +22,10 @@ def test_sigma_by_hand():
     S, A, delta = 2, 1, 0.1
     log_term = S * np.log(2) + np.log(2 * S * A / delta)
     # N(0,0) = 4, N(1,0) = 0, lambda = 1
-    assert np.isclose(m.sigma(delta)[0, 0], np.sqrt(log_term / (2 * 5)) + 1 / 5)
-    assert np.isclose(m.sigma(delta)[1, 0], np.sqrt(log_term / 2) + 1.0)
+    assert np.isclose(m.sigma(delta, "paper")[0, 0], np.sqrt(log_term / (2 * 5)) + 1 / 5)
+    assert np.isclose(m.sigma(delta, "paper")[1, 0], np.sqrt(log_term / 2) + 1.0)
     assert np.isclose(m.sigma(delta, "hoeffding")[0, 0], np.sqrt(2 * log_term / 5) + 1 / 5)
+    assert np.array_equal(m.sigma(delta), m.sigma(delta, "hoeffding"))      # the calibrated default
     assert np.allclose(penalty(np.array([0.5, 3.0]), H=4), [2.0, 8.0])
 
 

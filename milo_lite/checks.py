@@ -1,0 +1,40 @@
+"""Input validation shared by the neural modules: errors that name the problem."""
+from __future__ import annotations
+
+import math
+
+import torch
+
+
+def as_tensor(x, name: str, ndim: int | None = None, dim: int | None = None, dtype=torch.float32,
+              device=None) -> torch.Tensor:
+    """A finite float tensor; optionally of ``ndim`` dimensions with last dimension ``dim``."""
+    t = torch.as_tensor(x, dtype=dtype, device=device)
+    if ndim is not None and t.ndim != ndim:
+        raise ValueError(f"{name} must have {ndim} dimensions, got shape {tuple(t.shape)}")
+    if dim is not None and t.shape[-1] != dim:
+        raise ValueError(f"{name} must have last dimension {dim}, got shape {tuple(t.shape)}")
+    if t.numel() == 0:
+        raise ValueError(f"{name} is empty")
+    if not torch.isfinite(t).all():
+        bad = int((~torch.isfinite(t)).sum())
+        raise ValueError(f"{name} has {bad} NaN or infinite entries")
+    return t
+
+
+def positive(value, name: str, allow_zero: bool = False) -> float:
+    """A finite number > 0 (or >= 0 with ``allow_zero``)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        raise ValueError(f"{name} must be {'>= 0' if allow_zero else '> 0'} and finite, got {value!r}")
+    return v
+
+
+def same_length(**tensors) -> int:
+    lengths = {k: len(v) for k, v in tensors.items()}
+    if len(set(lengths.values())) != 1:
+        raise ValueError(f"inputs must have the same number of rows, got {lengths}")
+    return next(iter(lengths.values()))

@@ -1,0 +1,184 @@
+"""The MILO loop of Algorithm 2 (paper, Section "Practical Algorithm"), strictly offline.
+
+    fit (or load) the dynamics ensemble on D_o; threshold of the penalty on D_o;
+    RFF features and bandwidth from D_e; warm start pi by BC
+    for t = 0 .. T-1:
+        roll pi out in the ensemble from offline/expert start states   (no simulator)
+        w_t   = closed-form MMD discriminator of the rollouts against D_e
+        c     = (1 - lambda) w_t^T phi(s,a) + lambda b(s,a);  reward = -c
+        theta <- NPG step on the reward with the BC regulariser on D_e; critic fit
+        log; evaluate (callback, reporting only); checkpoint
+
+A killed run resumes from its last checkpoint and ends exactly where an
+uninterrupted run with the same seed ends: the generator state, the policy, the
+critic and the history are all checkpointed (the critic's optimiser is rebuilt at
+every fit, the NPG step has no state).
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from . import mmd
+from .bc import BCConfig, behaviour_cloning
+from .checks import as_tensor, positive, same_length
+from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction, policy_update
+from .penalties import EnsembleDiscrepancy
+from .rollouts import ModelEnv, rollout
+from .utils import write_json_atomic
+
+
+@dataclass
+class MiloConfig:
+    """Everything the MILO loop needs besides the data and the networks."""
+
+    iterations: int = 300
+    """Outer iterations, one NPG step each."""
+    rollouts_per_iter: int = 200
+    """Model trajectories per iteration (their steps make the NPG batch)."""
+    horizon: int = 100
+    """Model rollout length."""
+    expert_start_fraction: float = 0.2
+    """Share of start states drawn from the expert states (the rest from the offline states)."""
+    n_features: int = 512
+    """Random Fourier features D."""
+    bandwidth_quantile: float = 0.1
+    """Bandwidth = this quantile of pairwise distances of expert (s, a)."""
+    rff_kind: str = "gaussian"
+    """'gaussian' (RBF kernel, the paper) or 'uniform' (the authors' code)."""
+    normalize_w: bool = True
+    """w on the unit ball (the argmax of Algorithm 2); False is the authors' unnormalised gap."""
+    lambda_penalty: float = 0.1
+    """lambda in c = (1 - lambda) f + lambda b."""
+    cost_clip: str = "none"
+    """'none' (the paper) or 'authors' (f clamped to [-1, 0])."""
+    use_penalty: bool = True
+    """False: MILO without pessimism (b = 0)."""
+    penalty_quantile: float = 1.0
+    """Threshold of the discrepancy: its max (1.0, the authors) or a quantile over D_o."""
+    bc_warm_start: BCConfig = field(default_factory=lambda: BCConfig(loss="mse", epochs=1))
+    """Warm start on the offline data (the authors: MSE, one epoch); epochs=0 disables it."""
+    npg: NPGConfig = field(default_factory=NPGConfig)
+    pg: PGConfig = field(default_factory=PGConfig)
+    seed: int = 0
+    """Seed of rollouts, features and fits."""
+    checkpoint_every: int = 10
+    """Iterations between checkpoints (with ``out_dir``)."""
+    progress: bool = True
+    """tqdm bar over iterations."""
+
+
+def _atomic_torch_save(obj, path: Path) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+class Milo:
+    """State of one MILO run: call :meth:`run`; ``history`` holds one dict per iteration."""
+
+    def __init__(self, ensemble, offline: dict, expert: dict, policy: GaussianPolicy,
+                 value: ValueFunction, cfg: MiloConfig, terminated_fn=None, eval_fn=None,
+                 out_dir=None, max_state_norm: float | None = None):
+        positive(cfg.iterations, "iterations")
+        positive(cfg.rollouts_per_iter, "rollouts_per_iter")
+        if not 0 <= cfg.lambda_penalty <= 1:
+            raise ValueError(f"lambda_penalty must lie in [0, 1], got {cfg.lambda_penalty}")
+        ds, da = ensemble.obs_dim, ensemble.act_dim
+        self.off_s = as_tensor(offline["s"], "offline states", ndim=2, dim=ds)
+        self.off_a = as_tensor(offline["a"], "offline actions", ndim=2, dim=da)
+        same_length(offline_states=self.off_s, offline_actions=self.off_a)
+        self.exp_s = as_tensor(expert["s"], "expert states", ndim=2, dim=ds)
+        self.exp_a = as_tensor(expert["a"], "expert actions", ndim=2, dim=da)
+        same_length(expert_states=self.exp_s, expert_actions=self.exp_a)
+        if policy.obs_dim != ds or policy.act_dim != da:
+            raise ValueError(f"policy is ({policy.obs_dim}, {policy.act_dim}), data is ({ds}, {da})")
+        self.cfg, self.policy, self.value, self.eval_fn = cfg, policy, value, eval_fn
+        self.ensemble = ensemble
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.gen = torch.Generator().manual_seed(cfg.seed)
+        self.penalty = EnsembleDiscrepancy.fit(ensemble, self.off_s, self.off_a, cfg.penalty_quantile)
+        self.env = ModelEnv(ensemble, self.penalty, cfg.horizon, terminated_fn, max_state_norm)
+        x_e = torch.cat([self.exp_s, self.exp_a], dim=1)
+        bw = mmd.quantile_bandwidth(x_e, cfg.bandwidth_quantile, generator=self.gen)
+        self.rff = mmd.RandomFourierFeatures.create(ds + da, cfg.n_features, bw, self.gen, cfg.rff_kind)
+        self.phi_expert = self.rff(x_e)
+        self.history: list = []
+        self.iteration = 0
+        if not self._resume() and cfg.bc_warm_start.epochs > 0:
+            behaviour_cloning(policy, self.off_s, self.off_a, cfg.bc_warm_start, self.gen)
+
+    # checkpoints -----------------------------------------------------------------
+    def _ckpt_path(self):
+        return self.out_dir / "checkpoint.pt" if self.out_dir is not None else None
+
+    def _resume(self) -> bool:
+        path = self._ckpt_path()
+        if path is None or not path.exists():
+            return False
+        state = torch.load(path, weights_only=True)
+        self.policy.load_state_dict(state["policy"])
+        self.value.load_state_dict(state["value"])
+        self.gen.set_state(state["generator"])
+        self.iteration = int(state["iteration"])
+        self.history = json.loads((self.out_dir / "history.json").read_text())["history"][: self.iteration]
+        return True
+
+    def checkpoint(self) -> None:
+        if self.out_dir is None:
+            return
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        _atomic_torch_save({"policy": self.policy.state_dict(), "value": self.value.state_dict(),
+                            "generator": self.gen.get_state(), "iteration": self.iteration},
+                           self._ckpt_path())
+        write_json_atomic(self.out_dir / "history.json", {"config": asdict(self.cfg), "history": self.history})
+        with open(self.out_dir / "history.csv", "w", newline="") as fh:   # rewritten whole: never torn
+            if self.history:
+                w = csv.DictWriter(fh, fieldnames=list(self.history[0]))
+                w.writeheader()
+                w.writerows(self.history)
+
+    # the loop ----------------------------------------------------------------------
+    def start_states(self, n: int) -> torch.Tensor:
+        n_e = int(round(self.cfg.expert_start_fraction * n))
+        ie = torch.randint(len(self.exp_s), (n_e,), generator=self.gen)
+        io = torch.randint(len(self.off_s), (n - n_e,), generator=self.gen)
+        return torch.cat([self.exp_s[ie], self.off_s[io]])
+
+    def step(self) -> dict:
+        cfg = self.cfg
+        s0 = self.env.start(self.start_states(cfg.rollouts_per_iter), self.gen)
+        batch = rollout(self.env, lambda s: self.policy.sample(s, self.gen), s0, self.gen)
+        m = batch.mask.bool()
+        phi = self.rff(torch.cat([batch.s, batch.a], dim=-1))              # (B, T, D)
+        w = mmd.discriminator(phi[m], self.phi_expert, cfg.normalize_w)
+        f = phi @ w
+        b = batch.extra["penalty"] if cfg.use_penalty else torch.zeros_like(f)
+        cost = mmd.milo_cost(f, b, cfg.lambda_penalty, cfg.cost_clip)
+        info = policy_update(self.policy, self.value, batch, -cost, cfg.npg, cfg.pg,
+                             self.exp_s, self.exp_a, self.gen)
+        row = {"iteration": self.iteration + 1, "mmd": mmd.mmd(phi[m], self.phi_expert),
+               "mean_penalty": float(batch.extra["penalty"][m].mean()),
+               "mean_cost": float(cost[m].mean()), "model_steps": batch.n_steps,
+               "kl": info["kl"], "step_fraction": info["step_fraction"], "value_mse": info["value_mse"]}
+        if self.eval_fn is not None:
+            row.update(self.eval_fn(self.policy))
+        return row
+
+    def run(self) -> list:
+        its = range(self.iteration, self.cfg.iterations)
+        if self.cfg.progress:
+            from tqdm.auto import tqdm
+            its = tqdm(its, desc="MILO", initial=self.iteration, total=self.cfg.iterations)
+        for _ in its:
+            row = self.step()
+            self.iteration += 1
+            self.history.append(row)
+            if self.iteration % self.cfg.checkpoint_every == 0 or self.iteration == self.cfg.iterations:
+                self.checkpoint()
+        return self.history

@@ -1,0 +1,265 @@
+"""Dynamics ensemble: E MLPs trained at once through one vectorised layer.
+
+Each member predicts the normalised state change (s' - s - mean) / scale from the
+normalised (s, a), as in the paper (Appendix "Dynamics Ensemble Architecture").
+Weights are stored as (E, in, out) tensors, so one batched matmul runs all
+members; member k's initial weights and its minibatch order come from its own
+seed, so the ensemble trains exactly as E separate models would.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from torch import nn
+
+from .checks import as_tensor, positive, same_length
+
+
+class EnsembleLinear(nn.Module):
+    """y_k = x_k W_k + b_k for k = 1..E; x of shape (E, B, in)."""
+
+    def __init__(self, n_members: int, in_features: int, out_features: int):
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(n_members, in_features, out_features))
+        self.bias = nn.Parameter(torch.empty(n_members, 1, out_features))
+
+    def reset_member(self, k: int, generator: torch.Generator) -> None:
+        """PyTorch's nn.Linear initialisation, drawn from the member's own generator."""
+        fan_in = self.weight.shape[1]
+        bound = 1.0 / math.sqrt(fan_in)
+        with torch.no_grad():
+            self.weight[k].uniform_(-bound, bound, generator=generator)
+            self.bias[k].uniform_(-bound, bound, generator=generator)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+@dataclass
+class Normalizer:
+    """Per-dimension (x - mean) / scale, with scale the std (default) or the authors' mean absolute deviation."""
+
+    mean: torch.Tensor
+    scale: torch.Tensor
+
+    @classmethod
+    def fit(cls, x: torch.Tensor, kind: str = "std") -> "Normalizer":
+        mean = x.mean(0)
+        if kind == "std":
+            scale = x.std(0, unbiased=False)
+        elif kind == "mad":
+            scale = (x - mean).abs().mean(0)
+        else:
+            raise ValueError(f"normalisation kind must be 'std' or 'mad', got {kind!r}")
+        return cls(mean, scale.clamp_min(1e-6))
+
+    def __call__(self, x):
+        return (x - self.mean) / self.scale
+
+    def inverse(self, y):
+        return y * self.scale + self.mean
+
+
+class DynamicsEnsemble(nn.Module):
+    """E members (ds + da) -> hidden -> ... -> ds with ReLU, predicting normalised deltas."""
+
+    def __init__(self, obs_dim: int, act_dim: int, n_members: int = 4, hidden=(1024, 1024),
+                 member_seeds=None):
+        super().__init__()
+        if obs_dim < 1 or act_dim < 1 or n_members < 1:
+            raise ValueError(f"need obs_dim, act_dim, n_members >= 1, got {obs_dim}, {act_dim}, {n_members}")
+        self.obs_dim, self.act_dim, self.n_members = obs_dim, act_dim, n_members
+        self.hidden = tuple(int(h) for h in hidden)
+        sizes = (obs_dim + act_dim,) + self.hidden + (obs_dim,)
+        self.layers = nn.ModuleList(EnsembleLinear(n_members, i, o) for i, o in zip(sizes[:-1], sizes[1:]))
+        self.member_seeds = list(range(n_members)) if member_seeds is None else [int(s) for s in member_seeds]
+        if len(self.member_seeds) != n_members:
+            raise ValueError(f"need {n_members} member seeds, got {len(self.member_seeds)}")
+        for k, seed in enumerate(self.member_seeds):
+            g = torch.Generator().manual_seed(seed)
+            for layer in self.layers:
+                layer.reset_member(k, g)
+        for name, dim in (("s", obs_dim), ("a", act_dim), ("d", obs_dim)):
+            self.register_buffer(f"{name}_mean", torch.zeros(dim))
+            self.register_buffer(f"{name}_scale", torch.ones(dim))
+
+    # normalisation -------------------------------------------------------------
+    def set_normalization(self, s, a, s_next, kind: str = "std") -> None:
+        for name, x in (("s", s), ("a", a), ("d", s_next - s)):
+            n = Normalizer.fit(x, kind)
+            getattr(self, f"{name}_mean").copy_(n.mean)
+            getattr(self, f"{name}_scale").copy_(n.scale)
+
+    def inputs(self, s, a) -> torch.Tensor:
+        return torch.cat([(s - self.s_mean) / self.s_scale, (a - self.a_mean) / self.a_scale], dim=-1)
+
+    def targets(self, s, s_next) -> torch.Tensor:
+        return (s_next - s - self.d_mean) / self.d_scale
+
+    # forward -------------------------------------------------------------------
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised inputs (E, B, in) -> normalised deltas (E, B, ds)."""
+        for layer in self.layers[:-1]:
+            x = torch.relu(layer(x))
+        return self.layers[-1](x)
+
+    @torch.no_grad()
+    def predict_delta(self, s, a) -> torch.Tensor:
+        """Raw state changes of every member for the same inputs, shape (E, B, ds)."""
+        s, a = self._check(s, a)
+        x = self.inputs(s, a).unsqueeze(0).expand(self.n_members, -1, -1)
+        return self(x) * self.d_scale + self.d_mean
+
+    @torch.no_grad()
+    def predict(self, s, a) -> torch.Tensor:
+        """Next states of every member, shape (E, B, ds)."""
+        s, a = self._check(s, a)
+        return s.unsqueeze(0) + self.predict_delta(s, a)
+
+    def _check(self, s, a):
+        dev = self.s_mean.device
+        s = torch.as_tensor(s, dtype=torch.float32, device=dev)
+        a = torch.as_tensor(a, dtype=torch.float32, device=dev)
+        if s.shape[-1] != self.obs_dim or a.shape[-1] != self.act_dim or s.shape[:-1] != a.shape[:-1]:
+            raise ValueError(f"expected states (B, {self.obs_dim}) and actions (B, {self.act_dim}), "
+                             f"got {tuple(s.shape)} and {tuple(a.shape)}")
+        return s, a
+
+    def config(self) -> dict:
+        return {"obs_dim": self.obs_dim, "act_dim": self.act_dim, "n_members": self.n_members,
+                "hidden": list(self.hidden), "member_seeds": self.member_seeds}
+
+
+@dataclass
+class EnsembleFitConfig:
+    """How :func:`fit_ensemble` trains (defaults: the paper's Table, except epochs)."""
+
+    epochs: int = 300
+    """Passes over each member's training set (the paper: 300)."""
+    batch_size: int = 256
+    """Minibatch per member (the paper: 256)."""
+    lr: float = 5e-5
+    """Adam learning rate (the paper: 5e-5)."""
+    weight_decay: float = 0.0
+    """Decoupled weight decay (AdamW); 0 is plain Adam."""
+    holdout_fraction: float = 0.1
+    """Share of the data held out for early stopping (the same rows for every member)."""
+    patience: int = 10
+    """A member stops after this many epochs without holdout improvement; its best snapshot is kept."""
+    bootstrap: bool = False
+    """Train each member on its own bootstrap resample of the training rows."""
+    normalization: str = "std"
+    """'std', or 'mad' (mean absolute deviation, the authors' code)."""
+    split_seed: int = 0
+    """Seed of the holdout split."""
+    progress: bool = False
+    """Show a tqdm bar over epochs."""
+
+
+@dataclass
+class FitReport:
+    best_epoch: list
+    best_holdout_mse: list
+    history: list = field(default_factory=list)   # per epoch: {"epoch", "train_mse", "holdout_mse": [E]}
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _check_transitions(s, a, s_next, obs_dim, act_dim):
+    s = as_tensor(s, "states", ndim=2, dim=obs_dim)
+    a = as_tensor(a, "actions", ndim=2, dim=act_dim)
+    s_next = as_tensor(s_next, "next states", ndim=2, dim=obs_dim)
+    same_length(states=s, actions=a, next_states=s_next)
+    return s, a, s_next
+
+
+def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig | None = None,
+                 log=None) -> FitReport:
+    """Train every member on (s, a, s'), with per-member early stopping on a holdout split.
+
+    Member k shuffles (and, with ``bootstrap``, resamples) its rows with a generator
+    seeded by its own seed, so member k ends exactly where a one-member ensemble with
+    that seed would.  The best holdout snapshot of each member is copied (not
+    aliased) and restored at the end.  ``log(row)`` receives one dict per epoch.
+    """
+    cfg = cfg or EnsembleFitConfig()
+    for name in ("lr", "batch_size", "epochs"):
+        positive(getattr(cfg, name), name)
+    positive(cfg.weight_decay, "weight_decay", allow_zero=True)
+    if not 0 < cfg.holdout_fraction < 1:
+        raise ValueError(f"holdout_fraction must lie in (0, 1), got {cfg.holdout_fraction}")
+    dev = model.s_mean.device
+    s, a, s_next = (x.to(dev) for x in _check_transitions(s, a, s_next, model.obs_dim, model.act_dim))
+    n = len(s)
+    n_hold = max(1, int(round(cfg.holdout_fraction * n)))
+    if n - n_hold < 1:
+        raise ValueError(f"dataset of {n} rows is too small for a holdout split")
+    perm = torch.randperm(n, generator=torch.Generator().manual_seed(cfg.split_seed)).to(dev)
+    hold, train = perm[:n_hold], perm[n_hold:]
+    model.set_normalization(s[train], a[train], s_next[train], cfg.normalization)
+    X, Y = model.inputs(s, a), model.targets(s, s_next)
+    E, n_tr, B = model.n_members, len(train), int(cfg.batch_size)
+    gens = [torch.Generator().manual_seed(seed + 7919) for seed in model.member_seeds]
+    rows = torch.stack([train[torch.randint(n_tr, (n_tr,), generator=g).to(dev)] if cfg.bootstrap else train
+                        for g in gens])                                     # (E, n_tr)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    best = [float("inf")] * E
+    best_epoch = [0] * E
+    snapshot = [[p[k].detach().clone() for p in model.parameters()] for k in range(E)]
+    stale = torch.zeros(E, dtype=torch.long)
+    active = torch.ones(E, dtype=torch.bool, device=dev)
+    report = FitReport(best_epoch, best)
+    epochs = range(1, int(cfg.epochs) + 1)
+    if cfg.progress:
+        from tqdm.auto import tqdm
+        epochs = tqdm(epochs, desc="ensemble")
+    for epoch in epochs:
+        order = torch.stack([rows[k][torch.randperm(n_tr, generator=gens[k]).to(dev)] for k in range(E)])
+        tr_loss, tr_count = torch.zeros(E, device=dev), 0
+        for i in range(0, n_tr, B):
+            idx = order[:, i:i + B]                                         # (E, b)
+            pred = model(X[idx])
+            per_member = ((pred - Y[idx]) ** 2).mean(dim=(1, 2))            # (E,)
+            loss = (per_member * active).sum()   # members are independent: sum of their own losses
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            tr_loss += per_member.detach() * idx.shape[1]
+            tr_count += idx.shape[1]
+        with torch.no_grad():
+            xh = X[hold].unsqueeze(0).expand(E, -1, -1)
+            hold_mse = ((model(xh) - Y[hold]) ** 2).mean(dim=(1, 2)).cpu()
+        for k in range(E):
+            if not active[k]:
+                continue
+            if hold_mse[k] < best[k]:
+                best[k], best_epoch[k], stale[k] = float(hold_mse[k]), epoch, 0
+                snapshot[k] = [p[k].detach().clone() for p in model.parameters()]
+            else:
+                stale[k] += 1
+                if stale[k] >= cfg.patience:
+                    active[k] = False
+        row = {"epoch": epoch, "train_mse": (tr_loss / tr_count).cpu().tolist(),
+               "holdout_mse": hold_mse.tolist(), "active": active.cpu().tolist()}
+        report.history.append(row)
+        if log is not None:
+            log(row)
+        if not active.any():
+            break
+    with torch.no_grad():
+        for k in range(E):
+            for p, saved in zip(model.parameters(), snapshot[k]):
+                p[k].copy_(saved)
+    return report
+
+
+def holdout_mse(model: DynamicsEnsemble, s, a, s_next) -> np.ndarray:
+    """Normalised-delta MSE of each member on the given transitions, shape (E,)."""
+    s, a, s_next = _check_transitions(s, a, s_next, model.obs_dim, model.act_dim)
+    with torch.no_grad():
+        x = model.inputs(s, a).unsqueeze(0).expand(model.n_members, -1, -1)
+        return ((model(x) - model.targets(s, s_next)) ** 2).mean(dim=(1, 2)).cpu().numpy()

@@ -1,0 +1,104 @@
+"""Batched rollouts, in the true system or in the learned ensemble, as padded tensors.
+
+Every environment-like object here has ``horizon``, ``step(s, a, generator)`` and
+``terminated(s)``; a model step also returns the penalty of the (s, a) it was
+given, from the same batched forward.  Trajectories come back as (B, T, .) tensors
+with ``mask[b, t] = 1`` on real steps and ``done[b, t] = 1`` where a termination
+(not the time limit) ended the episode.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .penalties import EnsembleDiscrepancy
+
+
+@dataclass
+class Batch:
+    s: torch.Tensor        # (B, T, ds)
+    a: torch.Tensor        # (B, T, da)
+    s_next: torch.Tensor   # (B, T, ds)
+    mask: torch.Tensor     # (B, T) 1 on real steps
+    done: torch.Tensor     # (B, T) 1 where a termination ended the episode
+    extra: dict            # per-step (B, T) tensors such as "penalty" or "reward"
+
+    def flat(self, x: torch.Tensor) -> torch.Tensor:
+        """Real steps only, flattened: (N, .)."""
+        return x[self.mask.bool()]
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.mask.sum())
+
+
+@torch.no_grad()
+def rollout(env, policy_fn, s0: torch.Tensor, generator: torch.Generator | None = None,
+            horizon: int | None = None) -> Batch:
+    """Advance len(s0) trajectories together until termination or the horizon."""
+    B, T = len(s0), horizon or env.horizon
+    ds = s0.shape[-1]
+    s = s0.clone()
+    alive = torch.ones(B, dtype=torch.bool)
+    S = torch.zeros(B, T, ds)
+    S2 = torch.zeros(B, T, ds)
+    A, mask, done, extra = None, torch.zeros(B, T), torch.zeros(B, T), {}
+    for t in range(T):
+        a = policy_fn(s)
+        if A is None:
+            A = torch.zeros(B, T, a.shape[-1])
+        out = env.step(s, a, generator)
+        s2, info = out if isinstance(out, tuple) else (out, {})
+        for k, v in info.items():
+            extra.setdefault(k, torch.zeros(B, T))[:, t] = v * alive
+        S[:, t], A[:, t], S2[:, t] = s, a, s2
+        mask[:, t] = alive.float()
+        term = env.terminated(s2) & alive
+        done[:, t] = term.float()
+        alive = alive & ~term
+        s = s2
+        if not alive.any():
+            mask, done, S, A, S2 = mask[:, :t + 1], done[:, :t + 1], S[:, :t + 1], A[:, :t + 1], S2[:, :t + 1]
+            extra = {k: v[:, :t + 1] for k, v in extra.items()}
+            break
+    return Batch(S, A, S2, mask, done, extra)
+
+
+class ModelEnv:
+    """The learned ensemble as an environment, strictly offline.
+
+    Each trajectory follows one member, drawn uniformly at random when its start
+    state is drawn (the authors assign members round-robin per episode).  A fixed
+    member per trajectory keeps each rollout a consistent sample of one model's
+    dynamics, where switching members every step would average away the
+    disagreement that the penalty measures.  Every step runs all members in one
+    batched forward: the chosen member gives s', all of them give the penalty.
+    """
+
+    def __init__(self, ensemble, penalty: EnsembleDiscrepancy, horizon: int, terminated_fn=None,
+                 max_state_norm: float | None = None):
+        self.ensemble, self.penalty, self.horizon = ensemble, penalty, int(horizon)
+        self.terminated_fn = terminated_fn
+        self.max_state_norm = max_state_norm
+        self.members = None
+
+    def start(self, s0: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        self.members = torch.randint(self.ensemble.n_members, (len(s0),), generator=generator)
+        return s0
+
+    def step(self, s, a, generator=None):
+        if self.members is None or len(self.members) != len(s):
+            raise RuntimeError("call ModelEnv.start(s0) before stepping a new batch")
+        delta = self.ensemble.predict_delta(s, a)                  # (E, B, ds)
+        b = self.penalty.from_predictions(delta)
+        s2 = s + delta[self.members, torch.arange(len(s))]
+        return s2, {"penalty": b}
+
+    def terminated(self, s) -> torch.Tensor:
+        term = torch.zeros(len(s), dtype=torch.bool)
+        if self.terminated_fn is not None:
+            term |= self.terminated_fn(s)
+        if self.max_state_norm is not None:   # a model that diverges ends its episode (as the authors)
+            term |= s.norm(dim=-1) >= self.max_state_norm
+        return term | ~torch.isfinite(s).all(dim=-1)

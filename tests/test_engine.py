@@ -1,0 +1,237 @@
+"""The practical engine against independent computations."""
+import copy
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from milo_lite import mmd
+from milo_lite.bc import BCConfig, behaviour_cloning
+from milo_lite.milo import Milo, MiloConfig
+from milo_lite.models import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble
+from milo_lite.npg import (GaussianPolicy, NPGConfig, PGConfig, ValueFunction, conjugate_gradient, gae,
+                           npg_step)
+from milo_lite.pendulum import Pendulum, PendulumFeatures
+from milo_lite.penalties import EnsembleDiscrepancy, max_pairwise_discrepancy
+from milo_lite.rollouts import ModelEnv, rollout
+
+
+def toy_transitions(n=400, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    s = torch.randn(n, 3, generator=g)
+    a = torch.randn(n, 1, generator=g)
+    return s, a, s + 0.1 * torch.sin(s) + 0.05 * a
+
+
+def test_vectorised_ensemble_equals_separately_trained_members():
+    s, a, s2 = toy_transitions()
+    cfg = EnsembleFitConfig(epochs=6, batch_size=64, lr=1e-3, patience=2, bootstrap=True)
+    ens = DynamicsEnsemble(3, 1, 3, hidden=(16, 16), member_seeds=[5, 6, 7])
+    rep = fit_ensemble(ens, s, a, s2, cfg)
+    for k, seed in enumerate([5, 6, 7]):
+        one = DynamicsEnsemble(3, 1, 1, hidden=(16, 16), member_seeds=[seed])
+        rep1 = fit_ensemble(one, s, a, s2, cfg)
+        assert rep1.best_epoch[0] == rep.best_epoch[k]
+        for p, q in zip(ens.parameters(), one.parameters()):
+            assert torch.allclose(p[k], q[0], atol=1e-6)
+
+
+def test_best_snapshot_is_a_copy_not_an_alias():
+    s, a, s2 = toy_transitions()
+    ens = DynamicsEnsemble(3, 1, 2, hidden=(16,))
+    rep = fit_ensemble(ens, s, a, s2, EnsembleFitConfig(epochs=40, batch_size=32, lr=3e-2, patience=3))
+    # the restored weights give exactly the best holdout error recorded, not the last epoch's
+    from milo_lite.models import holdout_mse
+    n_hold = round(0.1 * len(s))
+    hold = torch.randperm(len(s), generator=torch.Generator().manual_seed(0))[:n_hold]
+    got = holdout_mse(ens, s[hold], a[hold], s2[hold])
+    assert np.allclose(got, rep.best_holdout_mse, rtol=1e-5)
+    last = [row["holdout_mse"] for row in rep.history][-1]
+    assert any(abs(l - b) > 1e-7 for l, b in zip(last, rep.best_holdout_mse)) or len(rep.history) == 40
+
+
+def test_discrepancy_matches_pair_loop():
+    preds = torch.randn(5, 50, 4, generator=torch.Generator().manual_seed(1))
+    brute = torch.zeros(50)
+    for i in range(5):
+        for j in range(i + 1, 5):
+            brute = torch.maximum(brute, (preds[i] - preds[j]).norm(dim=-1))
+    assert torch.allclose(max_pairwise_discrepancy(preds), brute, atol=1e-5)
+
+
+def test_penalty_is_normalised_and_clipped():
+    s, a, s2 = toy_transitions()
+    ens = DynamicsEnsemble(3, 1, 3, hidden=(16,))
+    fit_ensemble(ens, s, a, s2, EnsembleFitConfig(epochs=3, lr=1e-3))
+    pen = EnsembleDiscrepancy.fit(ens, s, a)
+    b = pen(s, a)
+    assert b.max() <= 1.0 and torch.isclose(b.max(), torch.tensor(1.0))
+    far = pen(s * 50, a * 50)
+    assert (far <= 1.0).all() and far.mean() > b.mean()
+
+
+def test_closed_form_discriminator_is_the_argmax_over_the_unit_ball():
+    g = torch.Generator().manual_seed(2)
+    rff = mmd.RandomFourierFeatures.create(3, 64, 1.0, g)
+    phi_p, phi_e = rff(torch.randn(300, 3, generator=g) + 0.5), rff(torch.randn(200, 3, generator=g))
+    gap = phi_p.mean(0) - phi_e.mean(0)
+    w = mmd.discriminator(phi_p, phi_e)
+    # numerical argmax: projected gradient ascent from random starts, and random unit vectors
+    best = -1.0
+    for start in range(5):
+        v = torch.randn(64, generator=g)
+        v = v / v.norm()
+        for _ in range(200):
+            v = v + 0.1 * gap
+            v = v / v.norm().clamp(min=1.0)
+        best = max(best, float(v @ gap))
+    rand = torch.randn(20000, 64, generator=g)
+    rand = rand / rand.norm(dim=1, keepdim=True)
+    assert float(w @ gap) >= best - 1e-6 and float(w @ gap) >= float((rand @ gap).max())
+    assert math.isclose(float(w @ gap), mmd.mmd(phi_p, phi_e), rel_tol=1e-5)
+
+
+def test_gaussian_rff_converges_to_rbf_kernel():
+    g = torch.Generator().manual_seed(3)
+    x, y = torch.randn(40, 2, generator=g), torch.randn(40, 2, generator=g)
+    exact = mmd.rbf_kernel(x, y, 1.3)
+    errs = []
+    for D in (64, 1024, 16384):
+        rff = mmd.RandomFourierFeatures.create(2, D, 1.3, g)
+        errs.append(float((rff(x) @ rff(y).T - exact).abs().max()))
+    assert errs[0] > errs[1] > errs[2] and errs[2] < 0.05
+    uni = mmd.RandomFourierFeatures.create(2, 16384, 1.3, g, kind="uniform")
+    assert float((uni(x) @ uni(y).T - exact).abs().max()) > 0.1   # the authors' variant is another kernel
+
+
+def test_conjugate_gradient_solves_spd_system():
+    g = torch.Generator().manual_seed(4)
+    M = torch.randn(20, 20, generator=g, dtype=torch.float64)
+    A = M @ M.T + 0.5 * torch.eye(20, dtype=torch.float64)
+    b = torch.randn(20, generator=g, dtype=torch.float64)
+    x = conjugate_gradient(lambda v: A @ v, b, iters=60)
+    assert torch.allclose(x, torch.linalg.solve(A, b), atol=1e-8)
+
+
+def test_gae_matches_a_plain_loop():
+    g = torch.Generator().manual_seed(5)
+    r, v = torch.randn(2, 6, generator=g), torch.randn(2, 7, generator=g)
+    dones = torch.zeros(2, 6)
+    dones[1, 3] = 1
+    mask = torch.ones(2, 6)
+    mask[1, 4:] = 0
+    adv, _ = gae(r, v, dones, mask, 0.9, 0.8)
+    for b in range(2):
+        T = int(mask[b].sum())
+        for t in range(T):
+            expect, coef = 0.0, 1.0
+            for k in range(t, T):
+                boot = 0.0 if dones[b, k] else v[b, k + 1]
+                expect += coef * (r[b, k] + 0.9 * boot - v[b, k])
+                if dones[b, k]:
+                    break
+                coef *= 0.9 * 0.8
+            assert math.isclose(float(adv[b, t]), float(expect), rel_tol=1e-5, abs_tol=1e-6)
+
+
+def test_trpo_step_respects_the_kl_bound():
+    g = torch.Generator().manual_seed(6)
+    pol = GaussianPolicy(3, 2, generator=g)
+    obs, act, adv = torch.randn(500, 3, generator=g), torch.randn(500, 2, generator=g), torch.randn(500, generator=g)
+    for max_kl in (1e-3, 1e-2, 5e-2):
+        p = copy.deepcopy(pol)
+        with torch.no_grad():
+            mean0, ls0 = p.mean(obs), p.std_log()
+        info = npg_step(p, obs, act, adv, NPGConfig(max_kl=max_kl, bc_coef=0.1), obs[:50], act[:50])
+        with torch.no_grad():
+            kl = float(p.kl_from(obs, mean0, ls0))
+        assert info["accepted"] and kl <= max_kl + 1e-9 and math.isclose(kl, info["kl"], rel_tol=1e-4)
+
+
+@pytest.mark.slow
+def test_npg_on_true_pendulum_is_within_10_percent_of_cem_planner():
+    from milo_lite.npg import policy_update
+    from milo_lite.planners import cem_mpc_returns
+    torch.set_num_threads(2)
+    g = torch.Generator().manual_seed(0)
+    env = Pendulum()
+    pol = GaussianPolicy(2, 1, log_std_init=0.0, generator=g, features=PendulumFeatures())
+    val = ValueFunction(2, hidden=(64, 64), features=PendulumFeatures())
+    ncfg = NPGConfig(max_kl=0.02, bc_coef=0.0)
+    pcfg = PGConfig(gamma=0.99, gae_lambda=0.95, value_epochs=5, value_lr=1e-3, value_batch=256)
+    for _ in range(120):
+        b = rollout(env, lambda s: pol.sample(s, g), env.reset(100, g), g)
+        policy_update(pol, val, b, env.reward(b.s, b.a), ncfg, pcfg, generator=g)
+    ge = torch.Generator().manual_seed(99)
+    s0 = env.reset(60, ge)
+    ev = rollout(env, lambda s: pol.mean(s), s0, torch.Generator().manual_seed(7))
+    npg_ret = float(env.reward(ev.s, ev.a).sum(1).mean())
+    cem_ret = float(cem_mpc_returns(env, s0, torch.Generator().manual_seed(7)).mean())
+    assert npg_ret >= cem_ret - 0.1 * abs(cem_ret), (npg_ret, cem_ret)
+
+
+def small_milo(out_dir, iterations, seed=0):
+    s, a, s2 = toy_transitions(300)
+    ens = DynamicsEnsemble(3, 1, 2, hidden=(16,), member_seeds=[1, 2])
+    fit_ensemble(ens, s, a, s2, EnsembleFitConfig(epochs=3, lr=1e-3))
+    pol = GaussianPolicy(3, 1, generator=torch.Generator().manual_seed(seed))
+    val = ValueFunction(3, hidden=(16,), generator=torch.Generator().manual_seed(seed + 1))
+    cfg = MiloConfig(iterations=iterations, rollouts_per_iter=8, horizon=5, n_features=32, seed=seed,
+                     checkpoint_every=2, progress=False, bc_warm_start=BCConfig(loss="mse", epochs=1),
+                     npg=NPGConfig(max_kl=0.05, cg_iters=5))
+    return Milo(ens, {"s": s, "a": a}, {"s": s[:40], "a": a[:40]}, pol, val, cfg, out_dir=out_dir)
+
+
+def test_checkpoint_resume_reproduces_uninterrupted_run(tmp_path):
+    full = small_milo(None, 6)
+    full.run()
+    part = small_milo(tmp_path / "run", 4)            # "killed" after 4 iterations
+    part.run()
+    resumed = small_milo(tmp_path / "run", 6)         # same command, longer budget: resumes at 4
+    assert resumed.iteration == 4
+    resumed.run()
+    for p, q in zip(full.policy.parameters(), resumed.policy.parameters()):
+        assert torch.equal(p, q)
+    assert [r["mmd"] for r in full.history] == [r["mmd"] for r in resumed.history]
+    assert (tmp_path / "run" / "history.csv").read_text().count("\n") == 7
+
+
+def test_model_rollouts_are_batched_and_follow_one_member():
+    s, a, s2 = toy_transitions()
+    ens = DynamicsEnsemble(3, 1, 3, hidden=(16,))
+    fit_ensemble(ens, s, a, s2, EnsembleFitConfig(epochs=2, lr=1e-3))
+    env = ModelEnv(ens, EnsembleDiscrepancy.fit(ens, s, a), horizon=4)
+    g = torch.Generator().manual_seed(0)
+    s0 = env.start(s[:10], g)
+    acts = torch.zeros(10, 1)
+    batch = rollout(env, lambda x: acts, s0, g)
+    expect = ens.predict(s[:10], acts)[env.members, torch.arange(10)]
+    assert torch.allclose(batch.s_next[:, 0], expect) and batch.extra["penalty"].shape == (10, 4)
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(s=torch.randn(10, 4)), "last dimension 3"),
+    (dict(a=torch.full((10, 1), float("nan"))), "NaN or infinite"),
+    (dict(s=torch.zeros(0, 3), a=torch.zeros(0, 1), s2=torch.zeros(0, 3)), "empty"),
+])
+def test_bad_data_is_rejected(bad, match):
+    s, a, s2 = toy_transitions(10)
+    args = {"s": s, "a": a, "s2": s2} | bad
+    with pytest.raises(ValueError, match=match):
+        fit_ensemble(DynamicsEnsemble(3, 1, 2, hidden=(8,)), args["s"], args["a"], args["s2"],
+                     EnsembleFitConfig(epochs=1))
+
+
+def test_bad_hyperparameters_are_rejected():
+    s, a, s2 = toy_transitions(20)
+    with pytest.raises(ValueError, match="lr must be > 0"):
+        fit_ensemble(DynamicsEnsemble(3, 1, 2, hidden=(8,)), s, a, s2, EnsembleFitConfig(lr=-1.0))
+    with pytest.raises(ValueError, match="bandwidth must be > 0"):
+        mmd.RandomFourierFeatures.create(3, 8, float("inf"), torch.Generator())
+    with pytest.raises(ValueError, match="max_kl must be > 0"):
+        npg_step(GaussianPolicy(3, 1), s, a, torch.zeros(20), NPGConfig(max_kl=0.0))
+    with pytest.raises(ValueError, match="lambda_penalty"):
+        mmd.milo_cost(torch.zeros(2), torch.zeros(2), 1.5)
+    with pytest.raises(ValueError, match="BC actions must have last dimension 1"):
+        behaviour_cloning(GaussianPolicy(3, 1), s, torch.zeros(20, 2))

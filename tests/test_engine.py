@@ -235,3 +235,40 @@ def test_bad_hyperparameters_are_rejected():
         mmd.milo_cost(torch.zeros(2), torch.zeros(2), 1.5)
     with pytest.raises(ValueError, match="BC actions must have last dimension 1"):
         behaviour_cloning(GaussianPolicy(3, 1), s, torch.zeros(20, 2))
+
+
+def test_pendulum_is_exactly_a_knr():
+    env = Pendulum()
+    g = torch.Generator().manual_seed(0)
+    s, a = env.reset(64, g), torch.randn(64, 1, generator=g) * 3
+    c = env.cfg
+    u = a[:, 0].clamp(-c.max_torque, c.max_torque)
+    thdot = s[:, 1] + c.dt * (3 * c.g / (2 * c.l) * torch.sin(s[:, 0]) + 3 / (c.m * c.l**2) * u)
+    expect = torch.stack([s[:, 0] + c.dt * thdot, thdot], dim=1)          # gymnasium's update, no speed clip
+    assert torch.allclose(env.mean_next(s, a), expect, atol=1e-5)
+    assert torch.allclose(env.mean_next(s, a), env.features(s, a) @ env.W_star.T)
+    assert not env.terminated(s).any()
+
+
+def test_datasets_are_deterministic_and_validated(tmp_path):
+    import numpy as np
+    from milo_lite.datasets import load_dataset, save_dataset
+    from milo_lite.pendulum_data import make_datasets, new_policy
+    env = Pendulum()
+    e, b = new_policy(torch.Generator().manual_seed(0)), new_policy(torch.Generator().manual_seed(1))
+    d1 = make_datasets(env, e, b, 500, n_expert_trajectories=3, seed=4)
+    d2 = make_datasets(env, e, b, 500, n_expert_trajectories=3, seed=4)
+    for k in ("s", "a", "s_next"):
+        assert d1["offline"][k].tobytes() == d2["offline"][k].tobytes()
+    p = save_dataset(tmp_path / "off", d1["offline"], {"seed": 4})
+    back = load_dataset(p, "offline", 2, 1)
+    assert np.array_equal(back["s"], d1["offline"]["s"]) and back["meta"] == {"seed": 4}
+    with pytest.raises(ValueError, match="field 'a' has shape"):
+        load_dataset(p, "offline", 2, 3)
+    bad = dict(d1["offline"])
+    bad["s"] = bad["s"].copy()
+    bad["s"][0, 0] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        load_dataset(save_dataset(tmp_path / "bad", bad, {}), "offline", 2, 1)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_dataset(tmp_path / "missing", "offline", 2, 1)

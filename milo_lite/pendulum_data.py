@@ -1,0 +1,94 @@
+"""Experts, behaviour policies and datasets of the pendulum test bed."""
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+
+import torch
+
+from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction, policy_update
+from .pendulum import Pendulum, PendulumFeatures
+from .rollouts import rollout
+
+POLICY_KW = {"hidden": (32, 32)}
+
+
+def new_policy(generator=None, log_std_init: float = 0.0) -> GaussianPolicy:
+    return GaussianPolicy(Pendulum.obs_dim, Pendulum.act_dim, log_std_init=log_std_init,
+                          generator=generator, features=PendulumFeatures(), **POLICY_KW)
+
+
+@torch.no_grad()
+def evaluate_policy(env: Pendulum, policy: GaussianPolicy, n: int = 50, seed: int = 12345,
+                    deterministic: bool = True) -> dict:
+    """Return mean and std over n episodes from fixed start states (the seed fixes them)."""
+    g = torch.Generator().manual_seed(seed)
+    b = rollout(env, lambda s: policy.act(s, deterministic, g), env.reset(n, g), g)
+    r = env.reward(b.s, b.a).sum(1)
+    return {"mean": float(r.mean()), "std": float(r.std()), "n": n}
+
+
+def train_expert(env: Pendulum, iterations: int = 120, n_envs: int = 100, seed: int = 0,
+                 snapshot_every: int = 5, progress: bool = False):
+    """NPG in the true pendulum; returns (policy, {iteration: snapshot}, curve of sampled returns)."""
+    g = torch.Generator().manual_seed(seed)
+    pol = new_policy(g)
+    val = ValueFunction(Pendulum.obs_dim, hidden=(64, 64), features=PendulumFeatures(), generator=g)
+    ncfg = NPGConfig(max_kl=0.02, bc_coef=0.0)
+    pcfg = PGConfig(gamma=0.99, gae_lambda=0.95, value_epochs=5, value_lr=1e-3, value_batch=256)
+    snaps, curve = {0: copy.deepcopy(pol)}, []
+    its = range(1, iterations + 1)
+    if progress:
+        from tqdm.auto import tqdm
+        its = tqdm(its, desc="pendulum expert")
+    for it in its:
+        b = rollout(env, lambda s: pol.sample(s, g), env.reset(n_envs, g), g)
+        r = env.reward(b.s, b.a)
+        policy_update(pol, val, b, r, ncfg, pcfg, generator=g)
+        curve.append(float(r.sum(1).mean()))
+        if it % snapshot_every == 0:
+            snaps[it] = copy.deepcopy(pol)
+    return pol, snaps, curve
+
+
+def save_policy(policy: GaussianPolicy, path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(policy.state_dict(), tmp)
+    tmp.replace(path)
+
+
+def load_policy(path) -> GaussianPolicy:
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"policy file {path} does not exist: run data_scripts/pendulum_data.py policies")
+    pol = new_policy()
+    pol.load_state_dict(torch.load(path, weights_only=True))
+    return pol
+
+
+def load_policies(folder) -> dict:
+    """{name: policy} for every entry of ``folder/policies.json``."""
+    folder = Path(folder)
+    meta = json.loads((folder / "policies.json").read_text())
+    return {name: load_policy(folder / entry["file"]) for name, entry in meta["policies"].items()}
+
+
+@torch.no_grad()
+def make_datasets(env: Pendulum, expert: GaussianPolicy, behaviour: GaussianPolicy, n_offline: int,
+                  n_expert_trajectories: int = 100, behaviour_noise: bool = True, seed: int = 0) -> dict:
+    """Offline transitions from the behaviour policy (sampled actions) and an expert pool
+    (deterministic expert, ``n_expert_trajectories`` full trajectories), as numpy float32 arrays."""
+    g = torch.Generator().manual_seed(seed)
+    T = env.horizon
+    n_traj = -(-n_offline // T)
+    ob = rollout(env, lambda s: behaviour.act(s, not behaviour_noise, g), env.reset(n_traj, g), g)
+    eb = rollout(env, lambda s: expert.mean(s), env.reset(n_expert_trajectories, g), g)
+    off = {k: getattr(ob, k).reshape(-1, getattr(ob, k).shape[-1])[:n_offline].numpy()
+           for k in ("s", "a", "s_next")}
+    exp = {k: getattr(eb, k).reshape(-1, getattr(eb, k).shape[-1]).numpy() for k in ("s", "a")}
+    return {"offline": off, "expert": exp,
+            "returns": {"behaviour": float(env.reward(ob.s, ob.a).sum(1).mean()),
+                        "expert": float(env.reward(eb.s, eb.a).sum(1).mean())}}

@@ -1,0 +1,116 @@
+"""MILO against BC on the pendulum test bed (chapter "The practical algorithm")."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .bc import BCConfig, behaviour_cloning
+from .milo import Milo, MiloConfig
+from .models import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble
+from .npg import NPGConfig, PGConfig, ValueFunction
+from .pendulum import Pendulum, PendulumFeatures
+from .pendulum_data import evaluate_policy, load_policies, make_datasets, new_policy
+from .presets import get_preset
+
+POLICY_DIR = Path(__file__).resolve().parents[1] / "data" / "pendulum"
+
+
+@dataclass
+class PendulumMiloConfig:
+    """Sizes of the pendulum experiment."""
+
+    seeds: list = field(default_factory=lambda: [0, 1, 2])
+    """Seeds (data draw, ensemble, policy, rollouts)."""
+    n_offline: int = 20_000
+    """Offline transitions from the ~50% behaviour policy."""
+    n_expert: int = 50
+    """Expert (s, a) pairs, subsampled from a pool of 100 expert trajectories."""
+    ensemble_members: int = 4
+    ensemble_hidden: tuple = (128, 128)
+    ensemble_epochs: int = 30
+    iterations: int = 40
+    """MILO iterations (one NPG step each)."""
+    rollouts_per_iter: int = 100
+    lambda_penalty: float = 0.5
+    eval_every: int = 5
+    """True-environment evaluation (reporting only) every this many iterations."""
+    eval_episodes: int = 30
+
+
+def config_for_preset(preset: str | None = None) -> PendulumMiloConfig:
+    p = get_preset(preset)
+    if p == "smoke":
+        return PendulumMiloConfig()
+    if p == "cpu":
+        return PendulumMiloConfig(seeds=[0, 1, 2, 3, 4], n_offline=100_000, ensemble_epochs=100, iterations=150,
+                                  ensemble_hidden=(256, 256))
+    return PendulumMiloConfig(seeds=list(range(5)), n_offline=1_000_000, ensemble_hidden=(1024, 1024),
+                              ensemble_epochs=300, iterations=300, rollouts_per_iter=400)
+
+
+def prepare(cfg: PendulumMiloConfig, seed: int, policy_dir=POLICY_DIR) -> dict:
+    """Data and a fitted ensemble for one seed (strictly from the committed policies)."""
+    env = Pendulum()
+    pols = load_policies(policy_dir)
+    d = make_datasets(env, pols["expert"], pols["behaviour_50"], cfg.n_offline, seed=seed)
+    g = torch.Generator().manual_seed(10_000 + seed)
+    pool = d["expert"]
+    idx = torch.randint(len(pool["s"]), (cfg.n_expert,), generator=g).numpy()
+    off = {k: torch.as_tensor(v) for k, v in d["offline"].items()}
+    exp = {k: torch.as_tensor(v[idx]) for k, v in pool.items()}
+    ens = DynamicsEnsemble(2, 1, cfg.ensemble_members, cfg.ensemble_hidden,
+                           member_seeds=[100 * seed + k for k in range(cfg.ensemble_members)])
+    fit_ensemble(ens, off["s"], off["a"], off["s_next"],
+                 EnsembleFitConfig(epochs=cfg.ensemble_epochs, lr=1e-3, patience=5, split_seed=seed))
+    return {"env": env, "offline": off, "expert": exp, "ensemble": ens, "policies": pols, "returns": d["returns"]}
+
+
+def run_bc(prep: dict, seed: int, data: str = "expert", epochs: int = 300) -> float:
+    s, a = prep["expert"]["s"], prep["expert"]["a"]
+    if data == "offline_expert":
+        s, a = torch.cat([s, prep["offline"]["s"]]), torch.cat([a, prep["offline"]["a"]])
+        epochs = max(1, epochs * len(prep["expert"]["s"]) // len(s))     # same number of gradient steps
+    pol = new_policy(torch.Generator().manual_seed(seed))
+    behaviour_cloning(pol, s, a, BCConfig(loss="nll", epochs=epochs), torch.Generator().manual_seed(seed))
+    return evaluate_policy(prep["env"], pol)["mean"]
+
+
+def run_milo(prep: dict, cfg: PendulumMiloConfig, seed: int, use_penalty: bool = True, out_dir=None) -> list:
+    env = prep["env"]
+    pol = new_policy(torch.Generator().manual_seed(seed), log_std_init=-0.5)
+    val = ValueFunction(2, hidden=(64, 64), features=PendulumFeatures(),
+                        generator=torch.Generator().manual_seed(seed + 1))
+    counter = {"k": 0}
+
+    def evaluate(policy):   # reporting only: the loop never reads it
+        counter["k"] += 1
+        if counter["k"] % cfg.eval_every and counter["k"] != cfg.iterations:
+            return {"true_return": float("nan")}
+        return {"true_return": evaluate_policy(env, policy, n=cfg.eval_episodes)["mean"]}
+
+    mcfg = MiloConfig(iterations=cfg.iterations, rollouts_per_iter=cfg.rollouts_per_iter, horizon=env.horizon,
+                      lambda_penalty=cfg.lambda_penalty, use_penalty=use_penalty, seed=seed, progress=False,
+                      npg=NPGConfig(max_kl=0.02, bc_coef=0.1),
+                      pg=PGConfig(gamma=0.99, gae_lambda=0.95, value_epochs=5, value_lr=1e-3, value_batch=256))
+    m = Milo(prep["ensemble"], prep["offline"], prep["expert"], pol, val, mcfg, eval_fn=evaluate, out_dir=out_dir)
+    return m.run()
+
+
+def run_all(cfg: PendulumMiloConfig) -> dict:
+    out = {"bc_expert": [], "bc_offline_expert": [], "milo": [], "milo_no_penalty": [], "expert": [], "behaviour": []}
+    for seed in cfg.seeds:
+        prep = prepare(cfg, seed)
+        out["bc_expert"].append(run_bc(prep, seed, "expert"))
+        out["bc_offline_expert"].append(run_bc(prep, seed, "offline_expert"))
+        for key, pen in (("milo", True), ("milo_no_penalty", False)):
+            h = run_milo(prep, cfg, seed, pen)
+            out[key].append([r["true_return"] for r in h])
+        out["expert"].append(evaluate_policy(prep["env"], prep["policies"]["expert"])["mean"])
+        out["behaviour"].append(evaluate_policy(prep["env"], prep["policies"]["behaviour_50"], deterministic=False)["mean"])
+    out["iterations"] = list(range(1, cfg.iterations + 1))
+    for k in ("milo", "milo_no_penalty"):
+        out[k] = np.array(out[k])
+    return out

@@ -7,3 +7,10 @@ parts:
       - file: book/introduction
       - file: book/covariate_shift
       - file: book/tabular_milo
+  - caption: The practical algorithm
+    numbered: true
+    chapters:
+      - file: book/practical_milo
+  - caption: Appendices
+    chapters:
+      - file: book/appendix_performance

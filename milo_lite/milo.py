@@ -84,17 +84,18 @@ class Milo:
 
     def __init__(self, ensemble, offline: dict, expert: dict, policy: GaussianPolicy,
                  value: ValueFunction, cfg: MiloConfig, terminated_fn=None, eval_fn=None,
-                 out_dir=None, max_state_norm: float | None = None):
+                 out_dir=None, max_state_norm: float | None = None, cost_input_fn=None):
         positive(cfg.iterations, "iterations")
         positive(cfg.rollouts_per_iter, "rollouts_per_iter")
         if not 0 <= cfg.lambda_penalty <= 1:
             raise ValueError(f"lambda_penalty must lie in [0, 1], got {cfg.lambda_penalty}")
         ds, da = ensemble.obs_dim, ensemble.act_dim
-        self.off_s = as_tensor(offline["s"], "offline states", ndim=2, dim=ds)
-        self.off_a = as_tensor(offline["a"], "offline actions", ndim=2, dim=da)
+        dev = ensemble.s_mean.device      # data, policy and critic live where the ensemble lives
+        self.off_s = as_tensor(offline["s"], "offline states", ndim=2, dim=ds, device=dev)
+        self.off_a = as_tensor(offline["a"], "offline actions", ndim=2, dim=da, device=dev)
         same_length(offline_states=self.off_s, offline_actions=self.off_a)
-        self.exp_s = as_tensor(expert["s"], "expert states", ndim=2, dim=ds)
-        self.exp_a = as_tensor(expert["a"], "expert actions", ndim=2, dim=da)
+        self.exp_s = as_tensor(expert["s"], "expert states", ndim=2, dim=ds, device=dev)
+        self.exp_a = as_tensor(expert["a"], "expert actions", ndim=2, dim=da, device=dev)
         same_length(expert_states=self.exp_s, expert_actions=self.exp_a)
         if policy.obs_dim != ds or policy.act_dim != da:
             raise ValueError(f"policy is ({policy.obs_dim}, {policy.act_dim}), data is ({ds}, {da})")
@@ -104,9 +105,11 @@ class Milo:
         self.gen = torch.Generator().manual_seed(cfg.seed)
         self.penalty = EnsembleDiscrepancy.fit(ensemble, self.off_s, self.off_a, cfg.penalty_quantile)
         self.env = ModelEnv(ensemble, self.penalty, cfg.horizon, terminated_fn, max_state_norm)
-        x_e = torch.cat([self.exp_s, self.exp_a], dim=1)
+        # the discriminator's input: [s, a] by default; a task may map it (e.g. angles to cos/sin)
+        self.cost_input = cost_input_fn or (lambda s, a: torch.cat([s, a], dim=-1))
+        x_e = self.cost_input(self.exp_s, self.exp_a)
         bw = mmd.quantile_bandwidth(x_e, cfg.bandwidth_quantile, generator=self.gen)
-        self.rff = mmd.RandomFourierFeatures.create(ds + da, cfg.n_features, bw, self.gen, cfg.rff_kind)
+        self.rff = mmd.RandomFourierFeatures.create(x_e.shape[-1], cfg.n_features, bw, self.gen, cfg.rff_kind)
         self.phi_expert = self.rff(x_e)
         self.history: list = []
         self.iteration = 0
@@ -146,8 +149,8 @@ class Milo:
     # the loop ----------------------------------------------------------------------
     def start_states(self, n: int) -> torch.Tensor:
         n_e = int(round(self.cfg.expert_start_fraction * n))
-        ie = torch.randint(len(self.exp_s), (n_e,), generator=self.gen)
-        io = torch.randint(len(self.off_s), (n - n_e,), generator=self.gen)
+        ie = torch.randint(len(self.exp_s), (n_e,), generator=self.gen).to(self.exp_s.device)
+        io = torch.randint(len(self.off_s), (n - n_e,), generator=self.gen).to(self.off_s.device)
         return torch.cat([self.exp_s[ie], self.off_s[io]])
 
     def step(self) -> dict:
@@ -155,7 +158,7 @@ class Milo:
         s0 = self.env.start(self.start_states(cfg.rollouts_per_iter), self.gen)
         batch = rollout(self.env, lambda s: self.policy.sample(s, self.gen), s0, self.gen)
         m = batch.mask.bool()
-        phi = self.rff(torch.cat([batch.s, batch.a], dim=-1))              # (B, T, D)
+        phi = self.rff(self.cost_input(batch.s, batch.a))                  # (B, T, D)
         w = mmd.discriminator(phi[m], self.phi_expert, cfg.normalize_w)
         f = phi @ w
         b = batch.extra["penalty"] if cfg.use_penalty else torch.zeros_like(f)

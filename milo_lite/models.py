@@ -18,6 +18,23 @@ from torch import nn
 from .checks import as_tensor, positive, same_length
 
 
+def default_precision(device) -> torch.dtype:
+    """bfloat16 where the hardware has fast bf16 matmuls (CPU AMX, CUDA with bf16), else float32."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float32
+    amx = getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    return torch.bfloat16 if device.type == "cpu" and amx() else torch.float32
+
+
+def resolve_precision(precision: str, device) -> torch.dtype:
+    if precision == "auto":
+        return default_precision(device)
+    if precision in ("float32", "bfloat16"):
+        return getattr(torch, precision)
+    raise ValueError(f"precision must be 'auto', 'float32' or 'bfloat16', got {precision!r}")
+
+
 class EnsembleLinear(nn.Module):
     """y_k = x_k W_k + b_k for k = 1..E; x of shape (E, B, in)."""
 
@@ -67,8 +84,9 @@ class DynamicsEnsemble(nn.Module):
     """E members (ds + da) -> hidden -> ... -> ds with ReLU, predicting normalised deltas."""
 
     def __init__(self, obs_dim: int, act_dim: int, n_members: int = 4, hidden=(1024, 1024),
-                 member_seeds=None):
+                 member_seeds=None, precision: str = "auto"):
         super().__init__()
+        self.precision = precision     # of predictions; training has its own setting
         if obs_dim < 1 or act_dim < 1 or n_members < 1:
             raise ValueError(f"need obs_dim, act_dim, n_members >= 1, got {obs_dim}, {act_dim}, {n_members}")
         self.obs_dim, self.act_dim, self.n_members = obs_dim, act_dim, n_members
@@ -100,18 +118,24 @@ class DynamicsEnsemble(nn.Module):
         return (s_next - s - self.d_mean) / self.d_scale
 
     # forward -------------------------------------------------------------------
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Normalised inputs (E, B, in) -> normalised deltas (E, B, ds)."""
-        for layer in self.layers[:-1]:
-            x = torch.relu(layer(x))
-        return self.layers[-1](x)
+    def forward(self, x: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """Normalised inputs (E, B, in) -> normalised deltas (E, B, ds), float32.
+
+        With ``dtype=torch.bfloat16`` the hidden layers run in bfloat16 (fp32
+        accumulation); the output layer always runs in float32, so the predictions,
+        and the disagreement between members, are not rounded to bfloat16.
+        """
+        with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
+            for layer in self.layers[:-1]:
+                x = torch.relu(layer(x))
+        return self.layers[-1](x.float())
 
     @torch.no_grad()
     def predict_delta(self, s, a) -> torch.Tensor:
         """Raw state changes of every member for the same inputs, shape (E, B, ds)."""
         s, a = self._check(s, a)
         x = self.inputs(s, a).unsqueeze(0).expand(self.n_members, -1, -1)
-        return self(x) * self.d_scale + self.d_mean
+        return self(x, resolve_precision(self.precision, x.device)) * self.d_scale + self.d_mean
 
     @torch.no_grad()
     def predict(self, s, a) -> torch.Tensor:
@@ -153,6 +177,8 @@ class EnsembleFitConfig:
     """Train each member on its own bootstrap resample of the training rows."""
     normalization: str = "std"
     """'std', or 'mad' (mean absolute deviation, the authors' code)."""
+    precision: str = "auto"
+    """Hidden layers in 'bfloat16' (default where matmuls are fast in it: CPU AMX, recent CUDA) or 'float32'."""
     split_seed: int = 0
     """Seed of the holdout split."""
     progress: bool = False
@@ -175,6 +201,29 @@ def _check_transitions(s, a, s_next, obs_dim, act_dim):
     s_next = as_tensor(s_next, "next states", ndim=2, dim=obs_dim)
     same_length(states=s, actions=a, next_states=s_next)
     return s, a, s_next
+
+
+def train_step(model: DynamicsEnsemble, opt, x: torch.Tensor, y: torch.Tensor, active: torch.Tensor,
+               dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """One optimiser step on member batches x (E, b, in), y (E, b, ds); returns each member's MSE.
+
+    The loss is the sum of the members' own mean losses, so each member's gradient
+    is exactly its own; stopped members (``active`` False) get none.
+    """
+    per_member = ((model(x, dtype) - y) ** 2).mean(dim=(1, 2))
+    loss = (per_member * active).sum()
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+    return per_member.detach()
+
+
+def make_optimizer(model: nn.Module, lr: float, weight_decay: float = 0.0):
+    """AdamW, fused (one pass over memory) where the build supports it."""
+    try:
+        return torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, fused=True)
+    except (RuntimeError, TypeError):
+        return torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
 
 
 def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig | None = None,
@@ -206,7 +255,8 @@ def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig |
     gens = [torch.Generator().manual_seed(seed + 7919) for seed in model.member_seeds]
     rows = torch.stack([train[torch.randint(n_tr, (n_tr,), generator=g).to(dev)] if cfg.bootstrap else train
                         for g in gens])                                     # (E, n_tr)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    dtype = resolve_precision(cfg.precision, dev)
+    opt = make_optimizer(model, cfg.lr, cfg.weight_decay)
     best = [float("inf")] * E
     best_epoch = [0] * E
     snapshot = [[p[k].detach().clone() for p in model.parameters()] for k in range(E)]
@@ -222,13 +272,8 @@ def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig |
         tr_loss, tr_count = torch.zeros(E, device=dev), 0
         for i in range(0, n_tr, B):
             idx = order[:, i:i + B]                                         # (E, b)
-            pred = model(X[idx])
-            per_member = ((pred - Y[idx]) ** 2).mean(dim=(1, 2))            # (E,)
-            loss = (per_member * active).sum()   # members are independent: sum of their own losses
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            tr_loss += per_member.detach() * idx.shape[1]
+            per_member = train_step(model, opt, X[idx], Y[idx], active, dtype)
+            tr_loss += per_member * idx.shape[1]
             tr_count += idx.shape[1]
         with torch.no_grad():
             xh = X[hold].unsqueeze(0).expand(E, -1, -1)

@@ -45,6 +45,11 @@ class PendulumFeatures(nn.Module):
         return torch.stack([torch.cos(s[..., 0]), torch.sin(s[..., 0]), s[..., 1]], dim=-1)
 
 
+def cost_input(s, a) -> torch.Tensor:
+    """(cos theta, sin theta, theta_dot, a): the discriminator's view of (s, a), blind to full turns."""
+    return torch.cat([torch.cos(s[..., :1]), torch.sin(s[..., :1]), s[..., 1:], a], dim=-1)
+
+
 class Pendulum:
     obs_dim, act_dim, feature_dim = 2, 1, 4
 

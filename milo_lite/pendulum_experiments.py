@@ -11,7 +11,7 @@ from .bc import BCConfig, behaviour_cloning
 from .milo import Milo, MiloConfig
 from .models import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble
 from .npg import NPGConfig, PGConfig, ValueFunction
-from .pendulum import Pendulum, PendulumFeatures
+from .pendulum import Pendulum, PendulumFeatures, cost_input
 from .pendulum_data import evaluate_policy, load_policies, make_datasets, new_policy
 from .presets import get_preset
 
@@ -26,12 +26,12 @@ class PendulumMiloConfig:
     """Seeds (data draw, ensemble, policy, rollouts)."""
     n_offline: int = 20_000
     """Offline transitions from the ~50% behaviour policy."""
-    n_expert: int = 50
-    """Expert (s, a) pairs, subsampled from a pool of 100 expert trajectories."""
+    n_expert: int = 200
+    """Expert (s, a) pairs (two trajectories' worth), subsampled from a pool of 100 expert trajectories."""
     ensemble_members: int = 4
     ensemble_hidden: tuple = (128, 128)
     ensemble_epochs: int = 30
-    iterations: int = 40
+    iterations: int = 60
     """MILO iterations (one NPG step each)."""
     rollouts_per_iter: int = 100
     lambda_penalty: float = 0.5
@@ -95,7 +95,8 @@ def run_milo(prep: dict, cfg: PendulumMiloConfig, seed: int, use_penalty: bool =
                       lambda_penalty=cfg.lambda_penalty, use_penalty=use_penalty, seed=seed, progress=False,
                       npg=NPGConfig(max_kl=0.02, bc_coef=0.1),
                       pg=PGConfig(gamma=0.99, gae_lambda=0.95, value_epochs=5, value_lr=1e-3, value_batch=256))
-    m = Milo(prep["ensemble"], prep["offline"], prep["expert"], pol, val, mcfg, eval_fn=evaluate, out_dir=out_dir)
+    m = Milo(prep["ensemble"], prep["offline"], prep["expert"], pol, val, mcfg, eval_fn=evaluate, out_dir=out_dir,
+             cost_input_fn=cost_input)
     return m.run()
 
 

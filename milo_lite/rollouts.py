@@ -38,20 +38,20 @@ def rollout(env, policy_fn, s0: torch.Tensor, generator: torch.Generator | None 
             horizon: int | None = None) -> Batch:
     """Advance len(s0) trajectories together until termination or the horizon."""
     B, T = len(s0), horizon or env.horizon
-    ds = s0.shape[-1]
+    ds, dev = s0.shape[-1], s0.device
     s = s0.clone()
-    alive = torch.ones(B, dtype=torch.bool)
-    S = torch.zeros(B, T, ds)
-    S2 = torch.zeros(B, T, ds)
-    A, mask, done, extra = None, torch.zeros(B, T), torch.zeros(B, T), {}
+    alive = torch.ones(B, dtype=torch.bool, device=dev)
+    S = torch.zeros(B, T, ds, device=dev)
+    S2 = torch.zeros(B, T, ds, device=dev)
+    A, mask, done, extra = None, torch.zeros(B, T, device=dev), torch.zeros(B, T, device=dev), {}
     for t in range(T):
         a = policy_fn(s)
         if A is None:
-            A = torch.zeros(B, T, a.shape[-1])
+            A = torch.zeros(B, T, a.shape[-1], device=dev)
         out = env.step(s, a, generator)
         s2, info = out if isinstance(out, tuple) else (out, {})
         for k, v in info.items():
-            extra.setdefault(k, torch.zeros(B, T))[:, t] = v * alive
+            extra.setdefault(k, torch.zeros(B, T, device=dev))[:, t] = v * alive
         S[:, t], A[:, t], S2[:, t] = s, a, s2
         mask[:, t] = alive.float()
         term = env.terminated(s2) & alive
@@ -84,7 +84,7 @@ class ModelEnv:
         self.members = None
 
     def start(self, s0: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
-        self.members = torch.randint(self.ensemble.n_members, (len(s0),), generator=generator)
+        self.members = torch.randint(self.ensemble.n_members, (len(s0),), generator=generator).to(s0.device)
         return s0
 
     def step(self, s, a, generator=None):
@@ -92,11 +92,11 @@ class ModelEnv:
             raise RuntimeError("call ModelEnv.start(s0) before stepping a new batch")
         delta = self.ensemble.predict_delta(s, a)                  # (E, B, ds)
         b = self.penalty.from_predictions(delta)
-        s2 = s + delta[self.members, torch.arange(len(s))]
+        s2 = s + delta[self.members, torch.arange(len(s), device=s.device)]
         return s2, {"penalty": b}
 
     def terminated(self, s) -> torch.Tensor:
-        term = torch.zeros(len(s), dtype=torch.bool)
+        term = torch.zeros(len(s), dtype=torch.bool, device=s.device)
         if self.terminated_fn is not None:
             term |= self.terminated_fn(s)
         if self.max_state_norm is not None:   # a model that diverges ends its episode (as the authors)

@@ -1,0 +1,226 @@
+"""Speed of the practical engine, measured side by side with a reference in one run.
+
+    python benchmarks/run.py --out benchmarks/results.json
+
+The reference follows the structure of the authors' code: a Python list of
+members trained one after another in float32, and model rollouts one
+trajectory and one step at a time with batch-1 forwards of each member and a
+Python loop over member pairs for the penalty.  Sizes are the paper's: 4 members
+of (1024, 1024), Hopper dimensions 12 + 3, batch 256, 40 000 samples per NPG
+step.  Each row is {"name", "ours", "reference", "ratio", "unit"}; machine rates
+(matmul in both precisions, copy bandwidth) are measured in the same run.
+Not part of CI: run it on an otherwise idle machine.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import torch  # noqa: E402
+from torch import nn  # noqa: E402
+
+from milo_lite.milo import Milo, MiloConfig  # noqa: E402
+from milo_lite.models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, holdout_mse,  # noqa: E402
+                              make_optimizer, resolve_precision, train_step)
+from milo_lite.npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction  # noqa: E402
+from milo_lite.penalties import EnsembleDiscrepancy, max_pairwise_discrepancy  # noqa: E402
+from milo_lite.rollouts import ModelEnv, rollout  # noqa: E402
+from milo_lite.utils import command_line, versions, write_json_atomic  # noqa: E402
+
+DS, DA, E, HIDDEN, BATCH, NPG_SAMPLES = 12, 3, 4, (1024, 1024), 256, 40_000
+
+
+def timeit(fn, repeat: int, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    t = time.perf_counter()
+    for _ in range(repeat):
+        fn()
+    return (time.perf_counter() - t) / repeat
+
+
+def machine_rates() -> dict:
+    out = {}
+    for name, dt in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
+        a, b = torch.randn(2048, 2048, dtype=dt), torch.randn(2048, 2048, dtype=dt)
+        out[f"matmul_{name}_flops"] = 2 * 2048**3 / timeit(lambda: a @ b, 10)
+    x = torch.randn(64_000_000)
+    y = torch.empty_like(x)
+    out["copy_bytes_per_s"] = 2 * x.numel() * 4 / timeit(lambda: y.copy_(x), 10)
+    return out
+
+
+def synthetic(n: int, seed: int = 0):
+    """Transitions of a fixed random smooth dynamics with Hopper's dimensions."""
+    g = torch.Generator().manual_seed(seed)
+    s, a = torch.randn(n, DS, generator=g), torch.randn(n, DA, generator=g)
+    W1, W2 = torch.randn(DS + DA, 64, generator=g) / 4, torch.randn(64, DS, generator=g) / 8
+    return s, a, s + torch.tanh(torch.cat([s, a], 1) @ W1) @ W2
+
+
+def reference_members():
+    return [nn.Sequential(nn.Linear(DS + DA, HIDDEN[0]), nn.ReLU(), nn.Linear(HIDDEN[0], HIDDEN[1]), nn.ReLU(),
+                          nn.Linear(HIDDEN[1], DS)) for _ in range(E)]
+
+
+def bench_training(rates: dict) -> list:
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(E, BATCH, DS + DA, generator=g)
+    y = torch.randn(E, BATCH, DS, generator=g)
+    ours = DynamicsEnsemble(DS, DA, E, HIDDEN)
+    opt = make_optimizer(ours, 5e-5)
+    active = torch.ones(E, dtype=torch.bool)
+    dtype = resolve_precision("auto", "cpu")
+    t_ours = timeit(lambda: train_step(ours, opt, x, y, active, dtype), 30)
+    members = reference_members()
+    opts = [torch.optim.Adam(m.parameters(), lr=5e-5) for m in members]
+
+    def ref_step():
+        for k, (m, o) in enumerate(zip(members, opts)):   # one member after another, float32
+            loss = ((m(x[k]) - y[k]) ** 2).mean()
+            o.zero_grad()
+            loss.backward()
+            o.step()
+    t_ref = timeit(ref_step, 10)
+    rows = [{"name": "ensemble_training_throughput", "ours": E * BATCH / t_ours, "reference": E * BATCH / t_ref,
+             "ratio": t_ref / t_ours, "unit": "samples/s", "precision": str(dtype).replace("torch.", "")}]
+    # roofline: FLOPs (forward + backward = 3x forward) and bytes (weights read in forward and
+    # backward, gradients written, AdamW reads param, grad, m, v and writes param, m, v)
+    sizes = [DS + DA, *HIDDEN, DS]
+    macs = E * BATCH * sum(i * o for i, o in zip(sizes[:-1], sizes[1:]))
+    flops = 3 * 2 * macs
+    n_params = sum(p.numel() for p in ours.parameters())
+    w_bytes = 2 if dtype == torch.bfloat16 else 4
+    bytes_moved = n_params * (4 + 2 * w_bytes + 4 + 7 * 4)     # cast copy, 2 weight reads, grad, optimiser
+    rate = rates["matmul_bfloat16_flops" if dtype == torch.bfloat16 else "matmul_float32_flops"]
+    bound = max(flops / rate, bytes_moved / rates["copy_bytes_per_s"])
+    rows.append({"name": "ensemble_step_over_roofline", "ours": t_ours / bound, "reference": t_ref / bound,
+                 "ratio": t_ours / bound, "unit": "x bound", "bound_s": bound, "flops": flops,
+                 "bytes": bytes_moved, "step_s": t_ours})
+    return rows
+
+
+def bench_accuracy() -> dict:
+    """Holdout error of the default precision against float32 on the same data and seeds."""
+    s, a, s2 = synthetic(25_000)
+    tr, te = slice(0, 20_000), slice(20_000, None)     # same dynamics, unseen rows
+    out = {}
+    for prec in ("float32", "auto"):
+        m = DynamicsEnsemble(DS, DA, E, (256, 256), member_seeds=[0, 1, 2, 3])
+        fit_ensemble(m, s[tr], a[tr], s2[tr], EnsembleFitConfig(epochs=8, lr=1e-3, precision=prec, patience=100))
+        out[prec] = float(holdout_mse(m, s[te], a[te], s2[te]).mean())
+    return {"name": "holdout_mse_default_vs_float32", "ours": out["auto"], "reference": out["float32"],
+            "ratio": out["auto"] / out["float32"], "unit": "normalised MSE", "target": "ratio within 1 +- 0.02",
+            "precision": str(resolve_precision("auto", "cpu")).replace("torch.", "")}
+
+
+def fitted_ensemble():
+    s, a, s2 = synthetic(5_000)
+    ens = DynamicsEnsemble(DS, DA, E, HIDDEN)
+    fit_ensemble(ens, s, a, s2, EnsembleFitConfig(epochs=1, lr=1e-4))
+    return ens, s, a
+
+
+def bench_rollouts(ens, s, a) -> dict:
+    pen = EnsembleDiscrepancy.fit(ens, s, a)
+    env = ModelEnv(ens, pen, horizon=100)
+    pol = GaussianPolicy(DS, DA)
+    g = torch.Generator().manual_seed(0)
+    n_traj = NPG_SAMPLES // 100
+
+    def ours():
+        s0 = env.start(s[:n_traj], g)
+        rollout(env, lambda x: pol.sample(x, g), s0, g)
+    t_ours = timeit(ours, 2, warmup=1)
+    # reference: a list of members, one trajectory and one step at a time, pair loop for the penalty
+    members = []
+    with torch.no_grad():   # the same weights, one float32 network per member
+        for k in range(E):
+            m = nn.Sequential(*[nn.Linear(l.weight.shape[1], l.weight.shape[2]) for l in ens.layers])
+            for lin, l in zip(m, ens.layers):
+                lin.weight.copy_(l.weight[k].T)
+                lin.bias.copy_(l.bias[k, 0])
+            members.append(m)
+    acts = [nn.ReLU()] * (len(ens.layers) - 1)
+
+    @torch.no_grad()
+    def member_forward(k, x):
+        for i, lin in enumerate(members[k]):
+            x = lin(x)
+            if i < len(acts):
+                x = torch.relu(x)
+        return x
+
+    n_ref = 4   # trajectories measured for the reference (a rate: transitions per second)
+
+    @torch.no_grad()
+    def reference():
+        for j in range(n_ref):
+            x, member = s[j:j + 1], j % E
+            for t in range(100):
+                u = pol.sample(x, g)
+                inp = ens.inputs(x, u)
+                preds = [member_forward(k, inp) * ens.d_scale + ens.d_mean for k in range(E)]
+                b = 0.0
+                for i in range(E):
+                    for k in range(i + 1, E):
+                        b = max(b, float((preds[i] - preds[k]).norm()))
+                b = min(b / pen.threshold, 1.0)
+                x = x + preds[member]
+    t_ref = timeit(reference, 1, warmup=0)
+    ours_rate, ref_rate = NPG_SAMPLES / t_ours, n_ref * 100 / t_ref
+    # agreement of the default-precision penalty with float32 on the same inputs
+    d_def = pen(s[:4000], a[:4000])
+    prec, ens.precision = ens.precision, "float32"
+    d_32 = pen(s[:4000], a[:4000])
+    ens.precision = prec
+    return {"name": "model_rollout_throughput", "ours": ours_rate, "reference": ref_rate,
+            "ratio": ours_rate / ref_rate, "unit": "transitions/s",
+            "penalty_max_abs_diff_vs_float32": float((d_def - d_32).abs().max())}
+
+
+def bench_milo_iteration(ens, s, a) -> dict:
+    pol = GaussianPolicy(DS, DA, generator=torch.Generator().manual_seed(0))
+    val = ValueFunction(DS, hidden=(128, 128), generator=torch.Generator().manual_seed(1))
+    cfg = MiloConfig(iterations=3, rollouts_per_iter=NPG_SAMPLES // 100, horizon=100, progress=False,
+                     npg=NPGConfig(cg_iters=25), pg=PGConfig(value_epochs=2, value_batch=64))
+    m = Milo(ens, {"s": s, "a": a}, {"s": s[:500], "a": a[:500]}, pol, val, cfg)
+    m.step()
+    t = time.perf_counter()
+    n = 2
+    for _ in range(n):
+        m.step()
+    sec = (time.perf_counter() - t) / n
+    return {"name": "milo_iteration_seconds", "ours": sec, "reference": None, "ratio": None, "unit": "s",
+            "target": "<= 5 s", "samples": NPG_SAMPLES}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    t0 = time.time()
+    rates = machine_rates()
+    rows = bench_training(rates)
+    rows.append(bench_accuracy())
+    ens, s, a = fitted_ensemble()
+    rows.append(bench_rollouts(ens, s, a))
+    rows.append(bench_milo_iteration(ens, s, a))
+    out = {"command": command_line(), "threads": args.threads, "machine_rates": rates, "rows": rows,
+           "wall_time_s": time.time() - t0, "versions": versions()}
+    write_json_atomic(args.out, out)
+    for r in rows:
+        print(f"{r['name']:34s} ours {r['ours']:.4g}  reference {r['reference'] if r['reference'] is None else format(r['reference'], '.4g')}"
+              f"  ratio {r['ratio'] if r['ratio'] is None else format(r['ratio'], '.3g')} {r['unit']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

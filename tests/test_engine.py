@@ -272,3 +272,31 @@ def test_datasets_are_deterministic_and_validated(tmp_path):
         load_dataset(save_dataset(tmp_path / "bad", bad, {}), "offline", 2, 1)
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load_dataset(tmp_path / "missing", "offline", 2, 1)
+
+
+KILL_SCRIPT = r'''
+import os, signal, sys
+sys.path.insert(0, {tests!r})
+from test_engine import small_milo
+m = small_milo({out!r}, 6)
+m.eval_fn = lambda policy: os.kill(os.getpid(), signal.SIGKILL) if m.iteration == 4 else {{}}
+m.run()
+'''
+
+
+def test_a_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
+    """SIGKILL in iteration 5 (after the checkpoint of iteration 4), then the same command again."""
+    import subprocess
+    import sys
+    from pathlib import Path
+    out = tmp_path / "killed"
+    code = KILL_SCRIPT.format(tests=str(Path(__file__).parent), out=str(out))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True)
+    assert proc.returncode == -9, proc.stderr.decode()[-2000:]
+    resumed = small_milo(out, 6)
+    assert resumed.iteration == 4
+    resumed.run()
+    full = small_milo(None, 6)
+    full.run()
+    for p, q in zip(full.policy.parameters(), resumed.policy.parameters()):
+        assert torch.equal(p, q)

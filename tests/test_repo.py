@@ -68,11 +68,9 @@ def test_glue_keys_and_figure_references_are_defined(nb):
     """The no-execution book check cannot see glued values or output figures; this test does."""
     import re
     md, code, figs = _notebook_parts(nb)
-    from milo_lite.tabular.experiments import METHODS
-    glued = set()
-    for k in re.findall(r'glue\(f?"([^"]+)"', code):
-        glued |= {k.replace("{m}", m) for m in METHODS} if "{m}" in k else {k}
+    # glue("name", ...) and f-string templates such as glue(f"pc_{m}", ...), read as patterns
+    patterns = [re.sub(r"\\\{\w+\\\}", r"\\w+", re.escape(k)) for k in re.findall(r'glue\(f?"([^"]+)"', code)]
     for key in re.findall(r"\{glue:text\}`([A-Za-z0-9_]+)", md):
-        assert key in glued, f"{nb.name}: glue key {key!r} is used in the text but never glued"
+        assert any(re.fullmatch(p, key) for p in patterns), f"{nb.name}: glue key {key!r} is used in the text but never glued"
     for ref in re.findall(r"\{numref\}`([^`]+)`", md):
         assert ref in figs, f"{nb.name}: {{numref}} `{ref}` names no figure of this notebook ({sorted(figs)})"

@@ -308,3 +308,29 @@ def holdout_mse(model: DynamicsEnsemble, s, a, s_next) -> np.ndarray:
     with torch.no_grad():
         x = model.inputs(s, a).unsqueeze(0).expand(model.n_members, -1, -1)
         return ((model(x) - model.targets(s, s_next)) ** 2).mean(dim=(1, 2)).cpu().numpy()
+
+
+def save_ensemble(model: DynamicsEnsemble, path) -> None:
+    """Weights (torch state dict, loadable with weights_only=True) and the architecture as JSON."""
+    import json
+    import os
+    from pathlib import Path
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(model.state_dict(), tmp)
+    os.replace(tmp, path)
+    path.with_suffix(".json").write_text(json.dumps(model.config(), indent=2))
+
+
+def load_ensemble(path, device=None) -> DynamicsEnsemble:
+    """The ensemble written by :func:`save_ensemble` (no pickle: weights_only=True)."""
+    import json
+    from pathlib import Path
+    path = Path(path)
+    if not path.exists() or not path.with_suffix(".json").exists():
+        raise FileNotFoundError(f"ensemble {path} (and {path.with_suffix('.json')}) not found")
+    cfg = json.loads(path.with_suffix(".json").read_text())
+    model = DynamicsEnsemble(cfg["obs_dim"], cfg["act_dim"], cfg["n_members"], cfg["hidden"], cfg["member_seeds"])
+    model.load_state_dict(torch.load(path, weights_only=True, map_location=device))
+    return model.to(device) if device is not None else model

@@ -300,3 +300,29 @@ def test_a_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
     full.run()
     for p, q in zip(full.policy.parameters(), resumed.policy.parameters()):
         assert torch.equal(p, q)
+
+
+def test_ensemble_save_load_roundtrip(tmp_path):
+    from milo_lite.models import load_ensemble, save_ensemble
+    s, a, s2 = toy_transitions()
+    ens = DynamicsEnsemble(3, 1, 2, hidden=(16,), member_seeds=[3, 4])
+    fit_ensemble(ens, s, a, s2, EnsembleFitConfig(epochs=2, lr=1e-3))
+    save_ensemble(ens, tmp_path / "ens.pt")
+    back = load_ensemble(tmp_path / "ens.pt")
+    assert torch.equal(back.predict(s, a), ens.predict(s, a)) and back.member_seeds == [3, 4]
+
+
+def test_quantile_bandwidth_matches_all_pairs():
+    g = torch.Generator().manual_seed(8)
+    x = torch.randn(150, 3, generator=g)
+    d = torch.cdist(x, x)
+    all_pairs = d[torch.triu(torch.ones(150, 150, dtype=torch.bool), 1)]
+    exact = float(torch.quantile(all_pairs, 0.2))
+    est = mmd.quantile_bandwidth(x, 0.2, n_pairs=200_000, generator=g)
+    assert abs(est - exact) < 0.02 * exact
+
+
+def test_tabular_sigma_fits_the_penalty_interface():
+    from milo_lite.penalties import TabularPenalty
+    pen = TabularPenalty(np.array([[0.5, 3.0], [0.1, 0.0]]), H=4)
+    assert np.allclose(pen(np.array([0, 0, 1]), np.array([0, 1, 0])), [2.0, 8.0, 0.4])

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -30,7 +29,7 @@ from .checks import as_tensor, positive, same_length
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction, policy_update
 from .penalties import EnsembleDiscrepancy
 from .rollouts import ModelEnv, rollout
-from .utils import write_json_atomic
+from .utils import atomic_torch_save, write_json_atomic
 
 
 @dataclass
@@ -71,12 +70,6 @@ class MiloConfig:
     """Iterations between checkpoints (with ``out_dir``)."""
     progress: bool = True
     """tqdm bar over iterations."""
-
-
-def _atomic_torch_save(obj, path: Path) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 class Milo:
@@ -136,7 +129,7 @@ class Milo:
         if self.out_dir is None:
             return
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        _atomic_torch_save({"policy": self.policy.state_dict(), "value": self.value.state_dict(),
+        atomic_torch_save({"policy": self.policy.state_dict(), "value": self.value.state_dict(),
                             "generator": self.gen.get_state(), "iteration": self.iteration},
                            self._ckpt_path())
         write_json_atomic(self.out_dir / "history.json", {"config": asdict(self.cfg), "history": self.history})

@@ -312,15 +312,9 @@ def holdout_mse(model: DynamicsEnsemble, s, a, s_next) -> np.ndarray:
 
 def save_ensemble(model: DynamicsEnsemble, path) -> None:
     """Weights (torch state dict, loadable with weights_only=True) and the architecture as JSON."""
-    import json
-    import os
-    from pathlib import Path
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(model.state_dict(), tmp)
-    os.replace(tmp, path)
-    path.with_suffix(".json").write_text(json.dumps(model.config(), indent=2))
+    from .utils import atomic_torch_save, write_json_atomic
+    path = atomic_torch_save(model.state_dict(), path)
+    write_json_atomic(path.with_suffix(".json"), model.config())
 
 
 def load_ensemble(path, device=None) -> DynamicsEnsemble:

@@ -10,6 +10,7 @@ import torch
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction, policy_update
 from .pendulum import Pendulum, PendulumFeatures
 from .rollouts import rollout
+from .utils import atomic_torch_save
 
 POLICY_KW = {"hidden": (32, 32)}
 
@@ -53,11 +54,7 @@ def train_expert(env: Pendulum, iterations: int = 120, n_envs: int = 100, seed: 
 
 
 def save_policy(policy: GaussianPolicy, path) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(policy.state_dict(), tmp)
-    tmp.replace(path)
+    atomic_torch_save(policy.state_dict(), path)
 
 
 def load_policy(path) -> GaussianPolicy:

@@ -79,6 +79,17 @@ def write_json_atomic(path, data: dict) -> Path:
     return path
 
 
+def atomic_torch_save(obj, path) -> Path:
+    """torch.save via a temporary file and a rename (tensors and dicts only: load with weights_only=True)."""
+    import torch
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+    return path
+
+
 def read_json(path) -> dict:
     path = Path(path)
     try:

@@ -101,7 +101,7 @@ class ValueFunction(nn.Module):
 
     def forward(self, obs, time_frac=None):
         x = self.features(obs)
-        tf = torch.zeros(x.shape[:-1] + (1,), dtype=x.dtype) if time_frac is None else time_frac.unsqueeze(-1)
+        tf = torch.zeros(x.shape[:-1] + (1,), dtype=x.dtype, device=x.device) if time_frac is None else time_frac.unsqueeze(-1)
         return self.net(torch.cat([x, tf], dim=-1)).squeeze(-1)
 
     def fit(self, obs, time_frac, targets, epochs: int = 2, lr: float = 1e-4, weight_decay: float = 1e-4,
@@ -255,10 +255,11 @@ def policy_update(policy: GaussianPolicy, value: ValueFunction, batch, rewards: 
                   generator: torch.Generator | None = None) -> dict:
     """GAE on ``batch`` with per-step ``rewards`` (B, T), one NPG step, then the critic fit."""
     B, T = batch.mask.shape
-    tf = (torch.arange(T, dtype=torch.float32) / T).expand(B, T)
+    horizon = batch.horizon or T
+    tf = (torch.arange(T, dtype=torch.float32, device=batch.mask.device) / horizon).expand(B, T)
     with torch.no_grad():
         v = value(batch.s, tf)
-        v_last = value(batch.s_next[:, -1], torch.ones(B))
+        v_last = value(batch.s_next[:, -1], torch.full((B,), T / horizon, device=batch.mask.device))
         v_next_T = v_last * (1.0 if pg_cfg.bootstrap_timeouts else 0.0)
     values = torch.cat([v, v_next_T.unsqueeze(1)], dim=1)
     # a trajectory that ended earlier than T has mask 0 after its end: its own last real step

@@ -23,6 +23,7 @@ class Batch:
     mask: torch.Tensor     # (B, T) 1 on real steps
     done: torch.Tensor     # (B, T) 1 where a termination ended the episode
     extra: dict            # per-step (B, T) tensors such as "penalty" or "reward"
+    horizon: int = 0       # the episode limit (T can be shorter when every trajectory ended early)
 
     def flat(self, x: torch.Tensor) -> torch.Tensor:
         """Real steps only, flattened: (N, .)."""
@@ -62,7 +63,7 @@ def rollout(env, policy_fn, s0: torch.Tensor, generator: torch.Generator | None 
             mask, done, S, A, S2 = mask[:, :t + 1], done[:, :t + 1], S[:, :t + 1], A[:, :t + 1], S2[:, :t + 1]
             extra = {k: v[:, :t + 1] for k, v in extra.items()}
             break
-    return Batch(S, A, S2, mask, done, extra)
+    return Batch(S, A, S2, mask, done, extra, T)
 
 
 class ModelEnv:

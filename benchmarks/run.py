@@ -44,6 +44,26 @@ def timeit(fn, repeat: int, warmup: int = 2) -> float:
     return (time.perf_counter() - t) / repeat
 
 
+def interleaved(fns: dict, rounds: int = 7, repeat: int = 5, warmup: int = 2) -> dict:
+    """Median seconds per call of each function, timed in alternating rounds.
+
+    Alternating the contenders spreads slow phases of a noisy machine (frequency
+    changes, neighbours) over all of them instead of penalising whichever ran then.
+    """
+    import statistics
+    for f in fns.values():
+        for _ in range(warmup):
+            f()
+    samples = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, f in fns.items():
+            t = time.perf_counter()
+            for _ in range(repeat):
+                f()
+            samples[k].append((time.perf_counter() - t) / repeat)
+    return {k: statistics.median(v) for k, v in samples.items()}
+
+
 def machine_rates() -> dict:
     out = {}
     for name, dt in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
@@ -76,7 +96,6 @@ def bench_training(rates: dict) -> list:
     opt = make_optimizer(ours, 5e-5)
     active = torch.ones(E, dtype=torch.bool)
     dtype = resolve_precision("auto", "cpu")
-    t_ours = timeit(lambda: train_step(ours, opt, x, y, active, dtype), 30)
     members = reference_members()
     opts = [torch.optim.Adam(m.parameters(), lr=5e-5) for m in members]
 
@@ -86,9 +105,15 @@ def bench_training(rates: dict) -> list:
             o.zero_grad()
             loss.backward()
             o.step()
-    t_ref = timeit(ref_step, 10)
+    t = interleaved({"ours": lambda: train_step(ours, opt, x, y, active, dtype),
+                     "ours32": lambda: train_step(ours, opt, x, y, active, torch.float32),
+                     "ref": ref_step})
+    t_ours, t_ours32, t_ref = t["ours"], t["ours32"], t["ref"]
     rows = [{"name": "ensemble_training_throughput", "ours": E * BATCH / t_ours, "reference": E * BATCH / t_ref,
-             "ratio": t_ref / t_ours, "unit": "samples/s", "precision": str(dtype).replace("torch.", "")}]
+             "ratio": t_ref / t_ours, "unit": "samples/s", "precision": str(dtype).replace("torch.", "")},
+            {"name": "ensemble_training_throughput_float32", "ours": E * BATCH / t_ours32,
+             "reference": E * BATCH / t_ref, "ratio": t_ref / t_ours32, "unit": "samples/s",
+             "precision": "float32", "note": "vectorisation alone, both sides in float32"}]
     # roofline: FLOPs (forward + backward = 3x forward) and bytes (weights read in forward and
     # backward, gradients written, AdamW reads param, grad, m, v and writes param, m, v)
     sizes = [DS + DA, *HIDDEN, DS]
@@ -99,9 +124,11 @@ def bench_training(rates: dict) -> list:
     bytes_moved = n_params * (4 + 2 * w_bytes + 4 + 7 * 4)     # cast copy, 2 weight reads, grad, optimiser
     rate = rates["matmul_bfloat16_flops" if dtype == torch.bfloat16 else "matmul_float32_flops"]
     bound = max(flops / rate, bytes_moved / rates["copy_bytes_per_s"])
-    rows.append({"name": "ensemble_step_over_roofline", "ours": t_ours / bound, "reference": t_ref / bound,
+    bound32 = max(flops / rates["matmul_float32_flops"], n_params * (4 + 4 + 4 + 7 * 4) / rates["copy_bytes_per_s"])
+    rows.append({"name": "ensemble_step_over_roofline", "ours": t_ours / bound, "reference": t_ref / bound32,
                  "ratio": t_ours / bound, "unit": "x bound", "bound_s": bound, "flops": flops,
-                 "bytes": bytes_moved, "step_s": t_ours})
+                 "bytes": bytes_moved, "step_s": t_ours,
+                 "note": "each side against the bound of its own precision"})
     return rows
 
 
@@ -137,6 +164,9 @@ def bench_rollouts(ens, s, a) -> dict:
         s0 = env.start(s[:n_traj], g)
         rollout(env, lambda x: pol.sample(x, g), s0, g)
     t_ours = timeit(ours, 2, warmup=1)
+    prec, ens.precision = ens.precision, "float32"
+    t_ours32 = timeit(ours, 2, warmup=1)
+    ens.precision = prec
     # reference: a list of members, one trajectory and one step at a time, pair loop for the penalty
     members = []
     with torch.no_grad():   # the same weights, one float32 network per member
@@ -156,11 +186,11 @@ def bench_rollouts(ens, s, a) -> dict:
                 x = torch.relu(x)
         return x
 
-    n_ref = 4   # trajectories measured for the reference (a rate: transitions per second)
+    n_ref = 12   # trajectories measured for the reference (a rate: transitions per second)
 
     @torch.no_grad()
-    def reference():
-        for j in range(n_ref):
+    def reference(n=n_ref):
+        for j in range(n):
             x, member = s[j:j + 1], j % E
             for t in range(100):
                 u = pol.sample(x, g)
@@ -172,6 +202,7 @@ def bench_rollouts(ens, s, a) -> dict:
                         b = max(b, float((preds[i] - preds[k]).norm()))
                 b = min(b / pen.threshold, 1.0)
                 x = x + preds[member]
+    reference(1)                                   # warm-up
     t_ref = timeit(reference, 1, warmup=0)
     ours_rate, ref_rate = NPG_SAMPLES / t_ours, n_ref * 100 / t_ref
     # agreement of the default-precision penalty with float32 on the same inputs
@@ -179,9 +210,13 @@ def bench_rollouts(ens, s, a) -> dict:
     prec, ens.precision = ens.precision, "float32"
     d_32 = pen(s[:4000], a[:4000])
     ens.precision = prec
-    return {"name": "model_rollout_throughput", "ours": ours_rate, "reference": ref_rate,
-            "ratio": ours_rate / ref_rate, "unit": "transitions/s",
-            "penalty_max_abs_diff_vs_float32": float((d_def - d_32).abs().max())}
+    return [{"name": "model_rollout_throughput", "ours": ours_rate, "reference": ref_rate,
+             "ratio": ours_rate / ref_rate, "unit": "transitions/s",
+             "precision": str(resolve_precision(ens.precision, "cpu")).replace("torch.", ""),
+             "penalty_max_abs_diff_vs_float32": float((d_def - d_32).abs().max())},
+            {"name": "model_rollout_throughput_float32", "ours": NPG_SAMPLES / t_ours32, "reference": ref_rate,
+             "ratio": NPG_SAMPLES / t_ours32 / ref_rate, "unit": "transitions/s", "precision": "float32",
+             "note": "batching alone, both sides in float32"}]
 
 
 def bench_milo_iteration(ens, s, a) -> dict:
@@ -211,7 +246,7 @@ def main(argv=None) -> int:
     rows = bench_training(rates)
     rows.append(bench_accuracy())
     ens, s, a = fitted_ensemble()
-    rows.append(bench_rollouts(ens, s, a))
+    rows += bench_rollouts(ens, s, a)
     rows.append(bench_milo_iteration(ens, s, a))
     out = {"command": command_line(), "threads": args.threads, "machine_rates": rates, "rows": rows,
            "wall_time_s": time.time() - t0, "versions": versions()}

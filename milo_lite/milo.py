@@ -102,7 +102,8 @@ class Milo:
         self.cost_input = cost_input_fn or (lambda s, a: torch.cat([s, a], dim=-1))
         x_e = self.cost_input(self.exp_s, self.exp_a)
         bw = mmd.quantile_bandwidth(x_e, cfg.bandwidth_quantile, generator=self.gen)
-        self.rff = mmd.RandomFourierFeatures.create(x_e.shape[-1], cfg.n_features, bw, self.gen, cfg.rff_kind)
+        self.rff = mmd.RandomFourierFeatures.create(x_e.shape[-1], cfg.n_features, bw, self.gen, cfg.rff_kind,
+                                                    device=dev)
         self.phi_expert = self.rff(x_e)
         self.history: list = []
         self.iteration = 0
@@ -162,8 +163,8 @@ class Milo:
                "mean_penalty": float(batch.extra["penalty"][m].mean()),
                "mean_cost": float(cost[m].mean()), "model_steps": batch.n_steps,
                "kl": info["kl"], "step_fraction": info["step_fraction"], "value_mse": info["value_mse"]}
-        if self.eval_fn is not None:
-            row.update(self.eval_fn(self.policy))
+        if self.eval_fn is not None:        # reporting only; gets the 1-based iteration number
+            row.update(self.eval_fn(self.policy, self.iteration + 1))
         return row
 
     def run(self) -> list:

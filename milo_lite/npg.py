@@ -72,7 +72,8 @@ class GaussianPolicy(nn.Module):
     @torch.no_grad()
     def sample(self, obs, generator: torch.Generator | None = None) -> torch.Tensor:
         mu = self.mean(obs)
-        noise = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+        # drawn on the CPU generator and moved, so one seeded generator serves CPU and CUDA alike
+        noise = torch.randn(mu.shape, generator=generator, dtype=mu.dtype).to(mu.device)
         return mu + self.std_log().exp() * noise
 
     @torch.no_grad()

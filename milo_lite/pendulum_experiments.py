@@ -83,11 +83,8 @@ def run_milo(prep: dict, cfg: PendulumMiloConfig, seed: int, use_penalty: bool =
     pol = new_policy(torch.Generator().manual_seed(seed), log_std_init=-0.5)
     val = ValueFunction(2, hidden=(64, 64), features=PendulumFeatures(),
                         generator=torch.Generator().manual_seed(seed + 1))
-    counter = {"k": 0}
-
-    def evaluate(policy):   # reporting only: the loop never reads it
-        counter["k"] += 1
-        if counter["k"] % cfg.eval_every and counter["k"] != cfg.iterations:
+    def evaluate(policy, iteration):   # reporting only: the loop never reads it
+        if iteration % cfg.eval_every and iteration != cfg.iterations:
             return {"true_return": float("nan")}
         return {"true_return": evaluate_policy(env, policy, n=cfg.eval_episodes)["mean"]}
 

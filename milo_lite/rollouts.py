@@ -53,12 +53,13 @@ def rollout(env, policy_fn, s0: torch.Tensor, generator: torch.Generator | None 
         s2, info = out if isinstance(out, tuple) else (out, {})
         for k, v in info.items():
             extra.setdefault(k, torch.zeros(B, T, device=dev))[:, t] = v * alive
+        term = env.terminated(s2) & alive          # a non-finite state terminates (ModelEnv)
+        s2 = torch.where(torch.isfinite(s2), s2, s)   # ... and is never stored: no NaN reaches GAE
         S[:, t], A[:, t], S2[:, t] = s, a, s2
         mask[:, t] = alive.float()
-        term = env.terminated(s2) & alive
         done[:, t] = term.float()
+        s = torch.where(alive[:, None], s2, s)        # ended rows stay frozen (masked out anyway)
         alive = alive & ~term
-        s = s2
         if not alive.any():
             mask, done, S, A, S2 = mask[:, :t + 1], done[:, :t + 1], S[:, :t + 1], A[:, :t + 1], S2[:, :t + 1]
             extra = {k: v[:, :t + 1] for k, v in extra.items()}

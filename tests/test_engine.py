@@ -197,6 +197,27 @@ def test_checkpoint_resume_reproduces_uninterrupted_run(tmp_path):
     assert (tmp_path / "run" / "history.csv").read_text().count("\n") == 7
 
 
+def test_diverging_model_states_never_reach_the_policy_update():
+    class Exploding:
+        horizon = 6
+
+        def step(self, s, a, g=None):
+            out = s * 10.0
+            out[0] = float("inf")            # row 0 diverges at once
+            return out
+
+        def terminated(self, s):
+            return ~torch.isfinite(s).all(dim=-1)
+
+    from milo_lite.npg import policy_update
+    b = rollout(Exploding(), lambda s: torch.zeros(len(s), 1), torch.ones(3, 3))
+    assert torch.isfinite(b.s).all() and torch.isfinite(b.s_next).all()
+    assert b.mask[0].tolist() == [1, 0, 0, 0, 0, 0] and b.done[0, 0] == 1
+    pol, val = GaussianPolicy(3, 1), ValueFunction(3, hidden=(8,))
+    info = policy_update(pol, val, b, torch.randn(b.mask.shape) * b.mask, NPGConfig(), PGConfig())
+    assert math.isfinite(info["value_mse"]) and all(torch.isfinite(p).all() for p in val.parameters())
+
+
 def test_model_rollouts_are_batched_and_follow_one_member():
     s, a, s2 = toy_transitions()
     ens = DynamicsEnsemble(3, 1, 3, hidden=(16,))
@@ -279,7 +300,7 @@ import os, signal, sys
 sys.path.insert(0, {tests!r})
 from test_engine import small_milo
 m = small_milo({out!r}, 6)
-m.eval_fn = lambda policy: os.kill(os.getpid(), signal.SIGKILL) if m.iteration == 4 else {{}}
+m.eval_fn = lambda policy, it: os.kill(os.getpid(), signal.SIGKILL) if it == 5 else {{}}
 m.run()
 '''
 

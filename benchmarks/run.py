@@ -28,7 +28,7 @@ from milo_lite.milo import Milo, MiloConfig  # noqa: E402
 from milo_lite.models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, holdout_mse,  # noqa: E402
                               make_optimizer, resolve_precision, train_step)
 from milo_lite.npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction  # noqa: E402
-from milo_lite.penalties import EnsembleDiscrepancy, max_pairwise_discrepancy  # noqa: E402
+from milo_lite.penalties import EnsembleDiscrepancy  # noqa: E402
 from milo_lite.rollouts import ModelEnv, rollout  # noqa: E402
 from milo_lite.utils import command_line, versions, write_json_atomic  # noqa: E402
 

@@ -24,9 +24,10 @@ class BCConfig:
     """Minibatch size."""
 
 
-def behaviour_cloning(policy: GaussianPolicy, s, a, cfg: BCConfig = BCConfig(),
+def behaviour_cloning(policy: GaussianPolicy, s, a, cfg: BCConfig | None = None,
                       generator: torch.Generator | None = None) -> list:
     """Fit ``policy`` to (s, a) in place; returns the loss of each epoch."""
+    cfg = cfg or BCConfig()
     s = as_tensor(s, "BC states", ndim=2, dim=policy.obs_dim)
     a = as_tensor(a, "BC actions", ndim=2, dim=policy.act_dim)
     same_length(states=s, actions=a)

@@ -76,9 +76,6 @@ class Normalizer:
     def __call__(self, x):
         return (x - self.mean) / self.scale
 
-    def inverse(self, y):
-        return y * self.scale + self.mean
-
 
 class DynamicsEnsemble(nn.Module):
     """E members (ds + da) -> hidden -> ... -> ds with ReLU, predicting normalised deltas."""

@@ -25,10 +25,6 @@ class Batch:
     extra: dict            # per-step (B, T) tensors such as "penalty" or "reward"
     horizon: int = 0       # the episode limit (T can be shorter when every trajectory ended early)
 
-    def flat(self, x: torch.Tensor) -> torch.Tensor:
-        """Real steps only, flattened: (N, .)."""
-        return x[self.mask.bool()]
-
     @property
     def n_steps(self) -> int:
         return int(self.mask.sum())

@@ -2,6 +2,7 @@
 
     python data_scripts/pendulum_data.py policies            # -> data/pendulum/policies.json + *.pt
     python data_scripts/pendulum_data.py datasets --preset smoke   # -> data/pendulum/*.npz (+ .json)
+    python data_scripts/pendulum_data.py policies --task pendulum_nonknr   # the GP chapter's variant
 
 The policies are small and committed; the datasets are regenerated deterministically
 from them and a seed.
@@ -11,6 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -20,20 +22,20 @@ import torch  # noqa: E402
 
 from milo_lite import seed_everything  # noqa: E402
 from milo_lite.datasets import save_dataset  # noqa: E402
-from milo_lite.pendulum import Pendulum  # noqa: E402
+from milo_lite.pendulum import TASKS, Pendulum  # noqa: E402
 from milo_lite.pendulum_data import (evaluate_policy, load_policies, make_datasets, new_policy,  # noqa: E402
                                      save_policy, train_expert)
 from milo_lite.presets import PRESETS, get_preset  # noqa: E402
 from milo_lite.utils import command_line, versions, write_json_atomic  # noqa: E402
 
-OUT = ROOT / "data" / "pendulum"
+DATA = ROOT / "data"
 SIZES = {"smoke": 20_000, "cpu": 100_000, "paper": 1_000_000}
 
 
 def policies(args) -> None:
     torch.set_num_threads(2)
     seed_everything(args.seed)
-    env = Pendulum()
+    env, OUT = Pendulum(TASKS[args.task]), DATA / args.task
     t0 = time.time()
     expert, snaps, curve = train_expert(env, args.iterations, seed=args.seed, progress=not args.no_progress)
     wall = time.time() - t0
@@ -56,18 +58,18 @@ def policies(args) -> None:
         entries[name] = {"file": f"{name}.pt", "return_mean": ev["mean"], "return_std": ev["std"],
                          "episodes": 50, "deterministic": det, "note": note}
     write_json_atomic(OUT / "policies.json", {
-        "task": "pendulum", "command": command_line(), "seed": args.seed, "wall_time_s": wall,
+        "task": args.task, "config": asdict(env.cfg), "command": command_line(), "seed": args.seed, "wall_time_s": wall,
         "training_curve": curve, "snapshot_returns": scores, "policies": entries, "versions": versions()})
     print({k: round(v["return_mean"], 1) for k, v in entries.items()}, f"{wall:.0f} s")
 
 
 def datasets(args) -> None:
     preset = get_preset(args.preset)
+    env, OUT = Pendulum(TASKS[args.task]), DATA / args.task
     pols = load_policies(OUT)
-    env = Pendulum()
     t0 = time.time()
     d = make_datasets(env, pols["expert"], pols["behaviour_50"], SIZES[preset], seed=args.seed)
-    meta = {"task": "pendulum", "preset": preset, "seed": args.seed, "command": command_line(),
+    meta = {"task": args.task, "preset": preset, "seed": args.seed, "command": command_line(),
             "returns": d["returns"], "versions": versions(), "wall_time_s": time.time() - t0}
     save_dataset(OUT / f"offline_{preset}", d["offline"], meta | {"policy": "behaviour_50", "size": SIZES[preset]})
     save_dataset(OUT / f"expert_{preset}", d["expert"], meta | {"policy": "expert", "trajectories": 100})
@@ -80,10 +82,12 @@ def main(argv=None) -> int:
     p = sub.add_parser("policies")
     p.add_argument("--iterations", type=int, default=120)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--task", choices=sorted(TASKS), default="pendulum")
     p.add_argument("--no-progress", action="store_true")
     d = sub.add_parser("datasets")
     d.add_argument("--preset", choices=PRESETS, default=None)
     d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--task", choices=sorted(TASKS), default="pendulum")
     args = ap.parse_args(argv)
     (policies if args.cmd == "policies" else datasets)(args)
     return 0

@@ -1,6 +1,7 @@
 """The MILO loop of Algorithm 2 (paper, Section "Practical Algorithm"), strictly offline.
 
-    fit (or load) the dynamics ensemble on D_o; threshold of the penalty on D_o;
+    fit (or load) the dynamics ensemble on D_o; threshold of the penalty on D_o
+        (or any calibrated model with its own sigma: KNR, GP);
     RFF features and bandwidth from D_e; warm start pi by BC
     for t = 0 .. T-1:
         roll pi out in the ensemble from offline/expert start states   (no simulator)
@@ -27,8 +28,9 @@ from . import mmd
 from .bc import BCConfig, behaviour_cloning
 from .checks import as_tensor, positive, same_length
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction, policy_update
-from .penalties import EnsembleDiscrepancy
-from .rollouts import ModelEnv, rollout
+from .models import DynamicsEnsemble
+from .penalties import EnsembleDiscrepancy, SigmaPenalty
+from .rollouts import CalibratedModelEnv, ModelEnv, rollout
 from .utils import atomic_torch_save, write_json_atomic
 
 
@@ -75,15 +77,15 @@ class MiloConfig:
 class Milo:
     """State of one MILO run: call :meth:`run`; ``history`` holds one dict per iteration."""
 
-    def __init__(self, ensemble, offline: dict, expert: dict, policy: GaussianPolicy,
+    def __init__(self, model, offline: dict, expert: dict, policy: GaussianPolicy,
                  value: ValueFunction, cfg: MiloConfig, terminated_fn=None, eval_fn=None,
                  out_dir=None, max_state_norm: float | None = None, cost_input_fn=None):
         positive(cfg.iterations, "iterations")
         positive(cfg.rollouts_per_iter, "rollouts_per_iter")
         if not 0 <= cfg.lambda_penalty <= 1:
             raise ValueError(f"lambda_penalty must lie in [0, 1], got {cfg.lambda_penalty}")
-        ds, da = ensemble.obs_dim, ensemble.act_dim
-        dev = ensemble.s_mean.device      # data, policy and critic live where the ensemble lives
+        ds, da = model.obs_dim, model.act_dim
+        dev = model.device                # data, policy and critic live where the model lives
         self.off_s = as_tensor(offline["s"], "offline states", ndim=2, dim=ds, device=dev)
         self.off_a = as_tensor(offline["a"], "offline actions", ndim=2, dim=da, device=dev)
         same_length(offline_states=self.off_s, offline_actions=self.off_a)
@@ -93,11 +95,15 @@ class Milo:
         if policy.obs_dim != ds or policy.act_dim != da:
             raise ValueError(f"policy is ({policy.obs_dim}, {policy.act_dim}), data is ({ds}, {da})")
         self.cfg, self.policy, self.value, self.eval_fn = cfg, policy, value, eval_fn
-        self.ensemble = ensemble
+        self.model = model
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.gen = torch.Generator().manual_seed(cfg.seed)
-        self.penalty = EnsembleDiscrepancy.fit(ensemble, self.off_s, self.off_a, cfg.penalty_quantile)
-        self.env = ModelEnv(ensemble, self.penalty, cfg.horizon, terminated_fn, max_state_norm)
+        if isinstance(model, DynamicsEnsemble):
+            self.penalty = EnsembleDiscrepancy.fit(model, self.off_s, self.off_a, cfg.penalty_quantile)
+            self.env = ModelEnv(model, self.penalty, cfg.horizon, terminated_fn, max_state_norm)
+        else:   # a calibrated model (KNR, GP): its own sigma is the penalty
+            self.penalty = SigmaPenalty(model)
+            self.env = CalibratedModelEnv(model, self.penalty, cfg.horizon, terminated_fn, max_state_norm)
         # the discriminator's input: [s, a] by default; a task may map it (e.g. angles to cos/sin)
         self.cost_input = cost_input_fn or (lambda s, a: torch.cat([s, a], dim=-1))
         x_e = self.cost_input(self.exp_s, self.exp_a)

@@ -101,6 +101,10 @@ class DynamicsEnsemble(nn.Module):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_scale", torch.ones(dim))
 
+    @property
+    def device(self) -> torch.device:
+        return self.s_mean.device
+
     # normalisation -------------------------------------------------------------
     def set_normalization(self, s, a, s_next, kind: str = "std") -> None:
         for name, x in (("s", s), ("a", a), ("d", s_next - s)):

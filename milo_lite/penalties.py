@@ -58,6 +58,20 @@ class EnsembleDiscrepancy:
         return self.from_predictions(self.ensemble.predict_delta(s, a))
 
 
+class SigmaPenalty:
+    """b(s, a) = min(sigma(s, a), 2) / 2 for a calibrated model's sigma (KNR, GP).
+
+    The paper's b = H min(sigma, 2) divided by 2H: the same shape on [0, 1], like the
+    ensemble penalty, so that lambda in c = (1 - lambda) f + lambda b weighs them alike.
+    """
+
+    def __init__(self, model):
+        self.model = model
+
+    def __call__(self, s, a) -> torch.Tensor:
+        return self.model.sigma(s, a).clamp(max=2.0) / 2
+
+
 class TabularPenalty:
     """b(s, a) = H min(sigma(s, a), 2) on integer states and actions."""
 

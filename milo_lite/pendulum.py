@@ -9,6 +9,8 @@ would break linearity),
 
 s' = W* phi(s, a) + zeta eps with phi(s, a) = (theta, theta_dot, sin theta, u): a
 Kernelized Nonlinear Regulator (paper, Example 2) with a known feature map.
+``TASKS["pendulum_nonknr"]`` adds quadratic drag and an angle-dependent motor gain,
+which no linear function of phi represents (the GP chapter's test bed).
 The reward is gymnasium's: -(wrap(theta)^2 + 0.1 theta_dot^2 + 0.001 u^2).
 """
 from __future__ import annotations
@@ -30,6 +32,18 @@ class PendulumConfig:
     noise_std: float = 0.01
     """zeta: standard deviation of the Gaussian transition noise."""
     horizon: int = 100
+    drag: float = 0.0
+    """Quadratic air drag c: adds -c theta_dot |theta_dot| to the angular acceleration (not a KNR)."""
+    gain_dip: float = 0.0
+    """Motor gain 1 - g (1 - cos theta) / 2: full at the top, 1 - g hanging down (not a KNR)."""
+
+    @property
+    def is_knr(self) -> bool:
+        return self.drag == 0 and self.gain_dip == 0
+
+
+#: The two test beds: the KNR pendulum, and a variant whose dynamics are not linear in phi.
+TASKS = {"pendulum": PendulumConfig(), "pendulum_nonknr": PendulumConfig(drag=0.05, gain_dip=0.6)}
 
 
 def wrap_angle(theta: torch.Tensor) -> torch.Tensor:
@@ -71,7 +85,13 @@ class Pendulum:
         return torch.stack([s[..., 0], s[..., 1], torch.sin(s[..., 0]), u], dim=-1)
 
     def mean_next(self, s, a) -> torch.Tensor:
-        return self.features(s, a) @ self.W_star.T
+        if self.cfg.is_knr:
+            return self.features(s, a) @ self.W_star.T
+        c = self.cfg
+        th, thd = s[..., 0], s[..., 1]
+        u = a[..., 0].clamp(-c.max_torque, c.max_torque) * (1 - c.gain_dip * (1 - torch.cos(th)) / 2)
+        thd2 = thd + c.dt * (3 * c.g / (2 * c.l) * torch.sin(th) + 3 / (c.m * c.l**2) * u - c.drag * thd * thd.abs())
+        return torch.stack([th + c.dt * thd2, thd2], dim=-1)
 
     def step(self, s, a, generator: torch.Generator | None = None) -> torch.Tensor:
         noise = torch.randn(s.shape, generator=generator, dtype=s.dtype)

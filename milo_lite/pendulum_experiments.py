@@ -78,7 +78,9 @@ def run_bc(prep: dict, seed: int, data: str = "expert", epochs: int = 300) -> fl
     return evaluate_policy(prep["env"], pol)["mean"]
 
 
-def run_milo(prep: dict, cfg: PendulumMiloConfig, seed: int, use_penalty: bool = True, out_dir=None) -> list:
+def run_milo(prep: dict, cfg: PendulumMiloConfig, seed: int, use_penalty: bool = True, out_dir=None,
+             model=None) -> list:
+    """MILO on ``prep``'s data with ``model`` (default: its ensemble; a KNR or GP model works alike)."""
     env = prep["env"]
     pol = new_policy(torch.Generator().manual_seed(seed), log_std_init=-0.5)
     val = ValueFunction(2, hidden=(64, 64), features=PendulumFeatures(),
@@ -92,7 +94,7 @@ def run_milo(prep: dict, cfg: PendulumMiloConfig, seed: int, use_penalty: bool =
                       lambda_penalty=cfg.lambda_penalty, use_penalty=use_penalty, seed=seed, progress=False,
                       npg=NPGConfig(max_kl=0.02, bc_coef=0.1),
                       pg=PGConfig(gamma=0.99, gae_lambda=0.95, value_epochs=5, value_lr=1e-3, value_batch=256))
-    m = Milo(prep["ensemble"], prep["offline"], prep["expert"], pol, val, mcfg, eval_fn=evaluate, out_dir=out_dir,
+    m = Milo(prep["ensemble"] if model is None else model, prep["offline"], prep["expert"], pol, val, mcfg, eval_fn=evaluate, out_dir=out_dir,
              cost_input_fn=cost_input)
     return m.run()
 

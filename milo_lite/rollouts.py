@@ -100,3 +100,24 @@ class ModelEnv:
         if self.max_state_norm is not None:   # a model that diverges ends its episode (as the authors)
             term |= s.norm(dim=-1) >= self.max_state_norm
         return term | ~torch.isfinite(s).all(dim=-1)
+
+
+class CalibratedModelEnv:
+    """A calibrated model (KNR, GP) as an environment: s' ~ P_hat(.|s, a), and the penalty.
+
+    The model provides ``sample_next(s, a, generator)``; ``penalty(s, a)`` is any
+    :mod:`milo_lite.penalties` callable.  There are no members to choose: the model's
+    own noise is the randomness, as in the paper's P_hat.
+    """
+
+    def __init__(self, model, penalty, horizon: int, terminated_fn=None, max_state_norm: float | None = None):
+        self.model, self.penalty, self.horizon = model, penalty, int(horizon)
+        self.terminated_fn, self.max_state_norm = terminated_fn, max_state_norm
+
+    def start(self, s0: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
+        return s0
+
+    def step(self, s, a, generator=None):
+        return self.model.sample_next(s, a, generator), {"penalty": self.penalty(s, a)}
+
+    terminated = ModelEnv.terminated

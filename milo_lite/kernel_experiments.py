@@ -1,0 +1,383 @@
+"""MILO with KNR and GP models on the pendulum test beds (chapters "KNR" and "Gaussian processes").
+
+MILO here is the engine's loop (:class:`milo_lite.milo.Milo`) with a calibrated model
+in place of the ensemble: its sigma is the penalty, its P_hat the simulator.
+
+The KNR experiment uses offline data from a behaviour policy whose actuator is limited
+to |a| <= 1 (``torque_limit``), while the expert uses up to the full torque 2: the
+expert's (s, a) with |a| > 1 have zero offline density, so d^{pi_e}/rho is infinite,
+but phi = (theta, theta_dot, sin theta, u) spans the same space on both sides, so the
+relative condition number is finite.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy import stats
+
+from .coverage import calibration_violations, relative_condition_number, second_moment
+from .gp import GPModel, Kernel, RFFGP, effective_dimension, fit_hyperparameters, nystrom_eigenvalues
+from .knr import KNRModel
+from .pendulum import TASKS, Pendulum
+from .pendulum_data import load_policies, make_datasets
+from .pendulum_experiments import run_bc, run_milo
+from .presets import get_preset
+
+DATA = Path(__file__).resolve().parents[1] / "data"
+
+
+@dataclass
+class KernelConfig:
+    """Sizes of the kernel chapters' experiments."""
+
+    seeds: list = field(default_factory=lambda: [0, 1, 2, 3, 4])
+    """Seeds of the main comparisons (data draw, policy, rollouts)."""
+    n_offline: int = 2000
+    """Offline transitions for the KNR (20 behaviour episodes)."""
+    n_expert: int = 200
+    """Expert (s, a) pairs, subsampled from a pool of 100 expert trajectories."""
+    behaviour: str = "behaviour_50"
+    """Behaviour policy of the offline data ('behaviour_50' or 'random')."""
+    behaviour_noise: float = 1.0
+    """Scale of the behaviour's action noise (1: its own Gaussian)."""
+    torque_limit: float = 1.0
+    """The behaviour's actuator limit |a| <= this (the expert's is 2)."""
+    ridge: float = 1e-3
+    """KNR ridge lambda."""
+    delta: float = 0.1
+    """Failure probability of the calibration (Assumption "calibration")."""
+    knr_beta: str = "theory"
+    """'theory' (Example 2's beta_n, with ||W*||_2 known) or 'bayes' (the posterior radius)."""
+    iterations: int = 40
+    """MILO iterations (one NPG step each)."""
+    rollouts_per_iter: int = 100
+    lambda_penalty: float = 0.5
+    eval_every: int = 10
+    """True-environment evaluation (reporting only) every this many iterations."""
+    eval_episodes: int = 30
+    gp_n_offline: int = 1000
+    """Offline transitions for the exact GP (and the KNR it is compared with)."""
+    gp_hyper_points: int = 300
+    """Points used to fit the GP's lengthscales by marginal likelihood."""
+    gp_features: int = 1000
+    """Random features of the scalable GP."""
+    n_o_grid: list = field(default_factory=lambda: [250, 500, 1000, 2000, 4000, 8000, 16000])
+    """n_o values of Err_o, information gain and d*."""
+    calibration_draws: int = 20
+    """Independent datasets of the calibration check."""
+    n_e_grid: list = field(default_factory=lambda: [50, 200, 1000])
+    """Expert sizes of the sweep."""
+    behaviour_grid: list = field(default_factory=lambda: ["random", "behaviour_50"])
+    sweep_seeds: list = field(default_factory=lambda: [0, 1])
+    """Seeds of the n_e and behaviour sweeps."""
+
+
+def config_for_preset(preset: str | None = None) -> KernelConfig:
+    p = get_preset(preset)
+    if p == "smoke":
+        return KernelConfig()
+    if p == "cpu":
+        return KernelConfig(iterations=80, sweep_seeds=[0, 1, 2, 3, 4], calibration_draws=100,
+                            n_e_grid=[25, 50, 100, 200, 500, 1000], behaviour_grid=["random", "behaviour_50"])
+    return KernelConfig(seeds=list(range(10)), iterations=150, sweep_seeds=list(range(10)), calibration_draws=200,
+                        n_e_grid=[25, 50, 100, 200, 500, 1000], gp_n_offline=2000)
+
+
+# data ------------------------------------------------------------------------------
+class LimitedPolicy:
+    """A behaviour policy with a weaker actuator (|a| <= limit) and scaled action noise."""
+
+    def __init__(self, policy, limit: float, noise: float = 1.0):
+        self.policy, self.limit, self.noise = policy, limit, noise
+
+    def mean(self, s):
+        return self.policy.mean(s).clamp(-self.limit, self.limit)
+
+    def act(self, s, deterministic: bool = False, generator=None):
+        mu = self.policy.mean(s)
+        if deterministic or self.noise == 0:
+            return mu.clamp(-self.limit, self.limit)
+        eps = torch.randn(mu.shape, generator=generator)
+        return (mu + self.noise * self.policy.std_log().exp() * eps).clamp(-self.limit, self.limit)
+
+
+def task_env(task: str) -> Pendulum:
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; expected one of {sorted(TASKS)}")
+    return Pendulum(TASKS[task])
+
+
+def make_data(task: str, cfg: KernelConfig, seed: int, n_offline: int | None = None, behaviour: str | None = None,
+              n_expert: int | None = None, noise: float | None = None) -> dict:
+    """Offline data (limited behaviour), the expert pool and an n_e subsample, as torch tensors."""
+    env = task_env(task)
+    pols = load_policies(DATA / task)
+    beh = LimitedPolicy(pols[behaviour or cfg.behaviour], cfg.torque_limit,
+                        cfg.behaviour_noise if noise is None else noise)
+    d = make_datasets(env, pols["expert"], beh, n_offline or cfg.n_offline, seed=seed)
+    off = {k: torch.as_tensor(v) for k, v in d["offline"].items()}
+    pool = {k: torch.as_tensor(v) for k, v in d["expert"].items()}
+    g = torch.Generator().manual_seed(10_000 + seed)
+    idx = torch.randint(len(pool["s"]), (n_expert or cfg.n_expert,), generator=g)
+    return {"env": env, "offline": off, "expert": {k: v[idx] for k, v in pool.items()}, "pool": pool,
+            "policies": pols, "returns": d["returns"]}
+
+
+def w_star_norm(env: Pendulum) -> float:
+    return float(torch.linalg.matrix_norm(env.W_star, 2))
+
+
+def bayes_beta(obs_dim: int, delta: float) -> float:
+    """chi_{d_S}(1 - delta): the radius of the Gaussian posterior's credible ball, in units of its std."""
+    return math.sqrt(stats.chi2.ppf(1 - delta, obs_dim))
+
+
+def fit_knr(env: Pendulum, off: dict, cfg: KernelConfig, beta: str | None = None) -> KNRModel:
+    kind = beta or cfg.knr_beta
+    b = None if kind == "theory" else env.cfg.noise_std * bayes_beta(env.obs_dim, cfg.delta)
+    return KNRModel(env.features, env.obs_dim, env.act_dim, env.feature_dim, env.cfg.noise_std, lam=cfg.ridge,
+                    beta=b, w_norm=w_star_norm(env), delta=cfg.delta).fit(off["s"], off["a"], off["s_next"])
+
+
+def gp_input(env: Pendulum):
+    """x = (cos theta, sin theta, theta_dot, u): the GP's view of (s, a)."""
+    def f(s, a):
+        u = a[..., :1].clamp(-env.cfg.max_torque, env.cfg.max_torque)
+        return torch.cat([torch.cos(s[..., :1]), torch.sin(s[..., :1]), s[..., 1:], u], dim=-1)
+    return f
+
+
+def fit_gp(env: Pendulum, off: dict, cfg: KernelConfig, seed: int, beta: float | None = None,
+           kernel: Kernel | None = None) -> GPModel:
+    """Exact GP on the first ``gp_n_offline`` transitions; lengthscales by marginal likelihood."""
+    f = gp_input(env)
+    n = min(cfg.gp_n_offline, len(off["s"]))
+    s, a, s2 = off["s"][:n], off["a"][:n], off["s_next"][:n]
+    if kernel is None:
+        g = torch.Generator().manual_seed(seed)
+        idx = torch.randperm(n, generator=g)[: cfg.gp_hyper_points]
+        kernel = fit_hyperparameters(Kernel(torch.ones(4)), f(s[idx], a[idx]), s2[idx] - s[idx], env.cfg.noise_std)
+    b = bayes_beta(env.obs_dim, cfg.delta) if beta is None else beta
+    return GPModel(kernel, f, env.obs_dim, env.act_dim, env.cfg.noise_std, beta=b, delta=cfg.delta).fit(s, a, s2)
+
+
+def mean_std(x) -> dict:
+    x = np.asarray(x, float)
+    return {"mean": float(x.mean()), "std": float(x.std()), "values": x.tolist()}
+
+
+def _milo_return(prep, cfg, seed, model, use_penalty=True) -> tuple:
+    h = run_milo(prep, cfg, seed, use_penalty, model=model)
+    curve = [r["true_return"] for r in h]
+    return curve[-1], curve, float(np.mean([r["mean_penalty"] for r in h]))
+
+
+def evaluation_points(d: dict, n_random: int = 2000, seed: int = 0) -> tuple:
+    """(s, a) where calibration is checked: offline, expert pool, and uniform over the box."""
+    g = torch.Generator().manual_seed(seed)
+    u = torch.rand(n_random, 3, generator=g)
+    rs = torch.stack([(2 * u[:, 0] - 1) * math.pi, (2 * u[:, 1] - 1) * 8], -1)
+    ra = (2 * u[:, 2:] - 1) * 2
+    s = torch.cat([d["offline"]["s"], d["pool"]["s"], rs])
+    a = torch.cat([d["offline"]["a"], d["pool"]["a"], ra])
+    return s, a
+
+
+def calibration(task: str, cfg: KernelConfig, make_model, n_offline: int, draws: int) -> dict:
+    """Share of independent datasets on which ||P_hat - P||_1 > min(sigma, 2) somewhere."""
+    any_viol, point_rate, saturated = [], [], []
+    for k in range(draws):
+        d = make_data(task, cfg, 1000 + k, n_offline=n_offline)
+        m = make_model(d, k)
+        s, a = evaluation_points(d, seed=k)
+        sig = m.sigma(s, a)
+        v = calibration_violations(m.predict_mean(s, a), d["env"].mean_next(s, a), sig, d["env"].cfg.noise_std)
+        any_viol.append(bool(v.any()))
+        point_rate.append(float(v.double().mean()))
+        saturated.append(float((sig >= 2).double().mean()))
+    return {"violation_rate": float(np.mean(any_viol)), "draws": draws, "pointwise_rate": float(np.mean(point_rate)),
+            "share_sigma_saturated": float(np.mean(saturated))}
+
+
+# the KNR chapter -------------------------------------------------------------------------
+def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None) -> dict:
+    task = "pendulum"
+    out = {"bc": [], "milo": [], "milo_no_penalty": [], "curves": {"milo": [], "milo_no_penalty": []},
+           "mean_penalty": {"milo": [], "milo_no_penalty": []}, "expert": [], "behaviour": []}
+    rcn, share_beyond, beta_theory = [], [], []
+    for seed in cfg.seeds:
+        d = make_data(task, cfg, seed)
+        m = fit_knr(d["env"], d["offline"], cfg)
+        beta_theory.append(m.beta)
+        c = relative_condition_number(second_moment(d["env"].features(d["pool"]["s"], d["pool"]["a"])),
+                                      second_moment(d["env"].features(d["offline"]["s"], d["offline"]["a"])))
+        rcn.append(c.value)
+        share_beyond.append(float((d["pool"]["a"].abs() > cfg.torque_limit + 1e-6).double().mean()))
+        out["bc"].append(run_bc(d, seed))
+        for key, pen in (("milo", True), ("milo_no_penalty", False)):
+            r, curve, mp = _milo_return(d, cfg, seed, m, pen)
+            out[key].append(r)
+            out["curves"][key].append(curve)
+            out["mean_penalty"][key].append(mp)
+        out["expert"].append(d["returns"]["expert"])
+        out["behaviour"].append(d["returns"]["behaviour"])
+        if progress:
+            progress(f"KNR seed {seed}: milo {out['milo'][-1]:.0f}, no penalty {out['milo_no_penalty'][-1]:.0f}, "
+                     f"bc {out['bc'][-1]:.0f}")
+    res = {k: mean_std(out[k]) for k in ("bc", "milo", "milo_no_penalty", "expert", "behaviour")}
+    res.update({
+        "curves": out["curves"], "mean_penalty": out["mean_penalty"],
+        "eval_iterations": [i for i in range(1, cfg.iterations + 1) if i % cfg.eval_every == 0 or i == cfg.iterations],
+        "relative_condition_number": float(np.mean(rcn)), "relative_condition_number_values": rcn,
+        "expert_share_beyond_torque_limit": float(np.mean(share_beyond)),
+        "density_ratio_finite": bool(np.mean(share_beyond) == 0),
+        "beta_theory": float(np.mean(beta_theory)), "bayes_beta": cfg_bayes_knr(cfg),
+        "score": "true return of the last iterate (higher is better)",
+    })
+    env = task_env(task)
+    cal_t = calibration(task, cfg, lambda d, k: fit_knr(d["env"], d["offline"], cfg, "theory"), cfg.n_offline,
+                        cfg.calibration_draws)
+    cal_b = calibration(task, cfg, lambda d, k: fit_knr(d["env"], d["offline"], cfg, "bayes"), cfg.n_offline,
+                        cfg.calibration_draws)
+    res["calibration_violation_rate"] = cal_t["violation_rate"] if cfg.knr_beta == "theory" else cal_b["violation_rate"]
+    res["calibration"] = {"theory": cal_t, "bayes": cal_b, "delta": cfg.delta}
+    res["err_o"] = err_o_curve(task, cfg, env)
+    if sweeps:
+        res["sweeps"] = knr_sweeps(cfg, progress)
+    return res
+
+
+def cfg_bayes_knr(cfg: KernelConfig) -> float:
+    return TASKS["pendulum"].noise_std * bayes_beta(2, cfg.delta)
+
+
+def err_o_curve(task: str, cfg: KernelConfig, env: Pendulum) -> dict:
+    """E_{d^pi_e}[min(sigma, 1)] against n_o (Err_o / 8H^2), with Theorem 3's rate sqrt(log(1 + n) / n)."""
+    d = make_data(task, cfg, 0, n_offline=max(cfg.n_o_grid))
+    e_s, e_a = d["pool"]["s"], d["pool"]["a"]
+    vals, fnorm, igain = [], [], []
+    for n in cfg.n_o_grid:
+        off = {k: v[:n] for k, v in d["offline"].items()}
+        m = fit_knr(env, off, cfg, "theory")
+        vals.append(float(m.sigma(e_s, e_a).clamp(max=1).mean()))
+        fnorm.append(float(m.feature_norm(e_s, e_a).mean()))
+        igain.append(m.information_gain())
+    n = np.asarray(cfg.n_o_grid, float)
+    rate = np.sqrt(np.log1p(n) / n)
+    return {"n_o": cfg.n_o_grid, "expected_min_sigma": vals, "expected_feature_norm": fnorm,
+            "information_gain": igain, "rate": (rate / rate[0] * fnorm[0]).tolist(), "horizon": env.horizon}
+
+
+def knr_sweeps(cfg: KernelConfig, progress=None) -> dict:
+    """MILO (KNR), MILO without penalty and BC over n_e, and over behaviour quality."""
+    out = {"n_e": {"grid": cfg.n_e_grid, "bc": [], "milo": [], "milo_no_penalty": []},
+           "behaviour": {"grid": cfg.behaviour_grid, "bc": [], "milo": [], "milo_no_penalty": []}}
+    for axis, grid in (("n_e", cfg.n_e_grid), ("behaviour", cfg.behaviour_grid)):
+        for v in grid:
+            row = {"bc": [], "milo": [], "milo_no_penalty": []}
+            for seed in cfg.sweep_seeds:
+                d = make_data("pendulum", cfg, seed, **({"n_expert": v} if axis == "n_e" else {"behaviour": v}))
+                m = fit_knr(d["env"], d["offline"], cfg)
+                row["bc"].append(run_bc(d, seed))
+                row["milo"].append(_milo_return(d, cfg, seed, m, True)[0])
+                row["milo_no_penalty"].append(_milo_return(d, cfg, seed, m, False)[0])
+            for k in row:
+                out[axis][k].append(mean_std(row[k]))
+            if progress:
+                progress(f"sweep {axis}={v}: " + ", ".join(f"{k} {np.mean(x):.0f}" for k, x in row.items()))
+    return out
+
+
+# the GP chapter ----------------------------------------------------------------------------
+def gp_experiments(cfg: KernelConfig, progress=None) -> dict:
+    """MILO (GP) vs MILO (KNR) vs BC on the non-KNR pendulum; d*, information gain, calibration."""
+    task = "pendulum_nonknr"
+    gcfg = replace(cfg, torque_limit=2.0)          # full actuator: the question here is the model class
+    out = {"bc": [], "milo_gp": [], "milo_knr": [], "curves": {"milo_gp": [], "milo_knr": []}, "expert": [],
+           "behaviour": [], "model_error": {"gp": [], "knr": []}}
+    kernels = []
+    for seed in cfg.seeds:
+        d = make_data(task, gcfg, seed, n_offline=cfg.gp_n_offline)
+        gp = fit_gp(d["env"], d["offline"], gcfg, seed)
+        kernels.append(gp.kernel.lengthscales.tolist())
+        knr = fit_knr(d["env"], d["offline"], gcfg, "bayes")
+        s, a = d["pool"]["s"], d["pool"]["a"]
+        truth = d["env"].mean_next(s, a)
+        out["model_error"]["gp"].append(float((gp.predict_mean(s, a) - truth).norm(dim=-1).mean()))
+        out["model_error"]["knr"].append(float((knr.predict_mean(s, a) - truth).norm(dim=-1).mean()))
+        out["bc"].append(run_bc(d, seed))
+        for key, model in (("milo_gp", gp), ("milo_knr", knr)):
+            r, curve, _ = _milo_return(d, gcfg, seed, model, True)
+            out[key].append(r)
+            out["curves"][key].append(curve)
+        out["expert"].append(d["returns"]["expert"])
+        out["behaviour"].append(d["returns"]["behaviour"])
+        if progress:
+            progress(f"GP seed {seed}: milo_gp {out['milo_gp'][-1]:.0f}, milo_knr {out['milo_knr'][-1]:.0f}, "
+                     f"bc {out['bc'][-1]:.0f}")
+    res = {k: mean_std(out[k]) for k in ("bc", "milo_gp", "milo_knr", "expert", "behaviour")}
+    res["curves"] = out["curves"]
+    res["model_error"] = {k: mean_std(v) for k, v in out["model_error"].items()}
+    res["eval_iterations"] = [i for i in range(1, cfg.iterations + 1) if i % cfg.eval_every == 0 or i == cfg.iterations]
+    res["lengthscales"] = kernels
+    res["score"] = "true return of the last iterate (higher is better)"
+    res.update(gp_information(task, gcfg))
+    cal = calibration(task, gcfg, lambda d, k: fit_gp(d["env"], d["offline"], gcfg, k), cfg.gp_n_offline,
+                      max(5, cfg.calibration_draws // 2))
+    cal_knr = calibration(task, gcfg, lambda d, k: fit_knr(d["env"], d["offline"], gcfg, "bayes"), cfg.gp_n_offline,
+                          max(5, cfg.calibration_draws // 2))
+    res["calibration_violation_rate"] = cal["violation_rate"]
+    res["calibration"] = {"gp": cal, "knr_misspecified": cal_knr, "delta": cfg.delta,
+                          "beta": bayes_beta(2, cfg.delta)}
+    return res
+
+
+def gp_information(task: str, cfg: KernelConfig) -> dict:
+    """d* (Nystrom) and information gain against n_o; the scalable GP's error against the exact one."""
+    d = make_data(task, cfg, 0, n_offline=max(cfg.n_o_grid))
+    env = d["env"]
+    gp = fit_gp(env, d["offline"], cfg, 0)
+    kern, f, z = gp.kernel, gp_input(env), env.cfg.noise_std
+    x = f(d["offline"]["s"], d["offline"]["a"])
+    g = torch.Generator().manual_seed(0)
+    eig = nystrom_eigenvalues(kern, x[torch.randperm(len(x), generator=g)[:1500]])
+    d_star, info, rff_err = [], [], []
+    for n in cfg.n_o_grid:
+        d_star.append(effective_dimension(eig, n, z))
+        if n <= 4000:
+            m = GPModel(kern, f, 2, 1, z, beta=1.0).fit(d["offline"]["s"][:n], d["offline"]["a"][:n],
+                                                        d["offline"]["s_next"][:n])
+            info.append(m.information_gain())
+        else:   # the exact Cholesky grows as n^3: past 4000 the scalable GP's value (checked below)
+            m = RFFGP(kern, f, 2, 1, z, cfg.gp_features, torch.Generator().manual_seed(1), beta=1.0).fit(
+                d["offline"]["s"][:n], d["offline"]["a"][:n], d["offline"]["s_next"][:n])
+            info.append(m.information_gain())
+    # the scalable variant against the exact posterior, at n = gp_n_offline
+    n = cfg.gp_n_offline
+    sl = {k: v[:n] for k, v in d["offline"].items()}
+    ex = GPModel(kern, f, 2, 1, z, beta=1.0).fit(sl["s"], sl["a"], sl["s_next"])
+    rf = RFFGP(kern, f, 2, 1, z, cfg.gp_features, torch.Generator().manual_seed(1), beta=1.0).fit(
+        sl["s"], sl["a"], sl["s_next"])
+    s, a = d["pool"]["s"][:2000], d["pool"]["a"][:2000]
+    (m1, v1), (m2, v2) = ex.posterior(s, a), rf.posterior(s, a)
+    scale = float((sl["s_next"] - sl["s"]).std())
+    return {"n_o": cfg.n_o_grid, "d_star": d_star, "information_gain": info,
+            "information_gain_method": ["exact" if n <= 4000 else "random features" for n in cfg.n_o_grid],
+            "nystrom_points": 1500, "eigenvalues": eig[:50].tolist(),
+            "scalable_gp": {"n": n, "features": cfg.gp_features,
+                            "mean_error_relative": float((m1 - m2).norm(dim=-1).mean() / scale),
+                            "std_error_relative": float(((v1.sqrt() - v2.sqrt()).abs() / v1.sqrt()).mean()),
+                            "information_gain_exact": ex.information_gain(),
+                            "information_gain_rff": rf.information_gain()}}
+
+
+def run_all(cfg: KernelConfig, progress=None) -> dict:
+    t0 = time.time()
+    knr = knr_experiments(cfg, progress=progress)
+    gp = gp_experiments(cfg, progress=progress)
+    return {"knr": knr, "gp": gp, "config": asdict(cfg), "wall_time_s": time.time() - t0}

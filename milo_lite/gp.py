@@ -84,6 +84,24 @@ def beta_theory(obs_dim: int, n: int, information_gain: float, delta: float = 0.
     return math.sqrt(obs_dim * (2 + 150 * math.log(obs_dim * max(n, 1) / delta) ** 3 * information_gain))
 
 
+def bayes_beta(obs_dim: int, delta: float, n_points: int = 1) -> float:
+    """Radius, in posterior standard deviations, of the Gaussian posterior's credible ball.
+
+    If h ~ GP, then h(x) - h_hat(x) ~ N(0, k_n(x, x) I) per point, and
+    ||h - h_hat|| <= beta sqrt(k_n) with beta^2 the (1 - delta / n_points) quantile of
+    chi^2_{d_S}: at one point (``n_points=1``), or at all of n_points at once (a union bound,
+    as for the finite sets of Srinivas et al. 2010).  A practical alternative to Example 3's
+    beta_n, which is orders of magnitude larger.
+    """
+    from scipy import stats
+
+    if not 0 < delta < 1:
+        raise ValueError(f"delta must lie in (0, 1), got {delta}")
+    if n_points < 1:
+        raise ValueError(f"n_points must be >= 1, got {n_points}")
+    return math.sqrt(stats.chi2.ppf(1 - delta / n_points, obs_dim))
+
+
 class _SigmaMixin:
     """sigma and sampling for any model with ``posterior(s, a) -> (mean delta, variance)``."""
 

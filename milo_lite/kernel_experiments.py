@@ -18,15 +18,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy import stats
-
 from .coverage import calibration_violations, relative_condition_number, second_moment
-from .gp import GPModel, Kernel, RFFGP, effective_dimension, fit_hyperparameters, nystrom_eigenvalues
+from .gp import GPModel, Kernel, RFFGP, bayes_beta, effective_dimension, fit_hyperparameters, nystrom_eigenvalues
 from .knr import KNRModel
 from .pendulum import TASKS, Pendulum
 from .pendulum_data import load_policies, make_datasets
 from .pendulum_experiments import run_bc, run_milo
 from .presets import get_preset
+from .rollouts import CalibratedModelEnv, rollout
 
 DATA = Path(__file__).resolve().parents[1] / "data"
 
@@ -52,7 +51,10 @@ class KernelConfig:
     delta: float = 0.1
     """Failure probability of the calibration (Assumption "calibration")."""
     knr_beta: str = "theory"
-    """'theory' (Example 2's beta_n, with ||W*||_2 known) or 'bayes' (the posterior radius)."""
+    """'theory' (Example 2's beta_n, with ||W*||_2 known), 'bayes' (the posterior radius at one
+    point) or 'union' (at ``union_points`` points at once)."""
+    union_points: int = 20_000
+    """Size of the finite set on which the 'union' radius holds at once (the check uses ~13,000)."""
     iterations: int = 40
     """MILO iterations (one NPG step each)."""
     rollouts_per_iter: int = 100
@@ -64,6 +66,8 @@ class KernelConfig:
     """Offline transitions for the exact GP (and the KNR it is compared with)."""
     gp_hyper_points: int = 300
     """Points used to fit the GP's lengthscales by marginal likelihood."""
+    gp_kernel: str = "matern52"
+    """The GP's kernel: 'matern52' (default: its posterior is calibrated here), 'matern32' or 'rbf'."""
     gp_features: int = 1000
     """Random features of the scalable GP."""
     n_o_grid: list = field(default_factory=lambda: [250, 500, 1000, 2000, 4000, 8000, 16000])
@@ -83,7 +87,7 @@ def config_for_preset(preset: str | None = None) -> KernelConfig:
         return KernelConfig()
     if p == "cpu":
         return KernelConfig(iterations=80, sweep_seeds=[0, 1, 2, 3, 4], calibration_draws=100,
-                            n_e_grid=[25, 50, 100, 200, 500, 1000], behaviour_grid=["random", "behaviour_50"])
+                            n_e_grid=[25, 100, 400, 1000], behaviour_grid=["random", "behaviour_50"])
     return KernelConfig(seeds=list(range(10)), iterations=150, sweep_seeds=list(range(10)), calibration_draws=200,
                         n_e_grid=[25, 50, 100, 200, 500, 1000], gp_n_offline=2000)
 
@@ -132,14 +136,13 @@ def w_star_norm(env: Pendulum) -> float:
     return float(torch.linalg.matrix_norm(env.W_star, 2))
 
 
-def bayes_beta(obs_dim: int, delta: float) -> float:
-    """chi_{d_S}(1 - delta): the radius of the Gaussian posterior's credible ball, in units of its std."""
-    return math.sqrt(stats.chi2.ppf(1 - delta, obs_dim))
-
-
 def fit_knr(env: Pendulum, off: dict, cfg: KernelConfig, beta: str | None = None) -> KNRModel:
     kind = beta or cfg.knr_beta
-    b = None if kind == "theory" else env.cfg.noise_std * bayes_beta(env.obs_dim, cfg.delta)
+    if kind not in ("theory", "bayes", "union"):
+        raise ValueError(f"KNR beta must be 'theory', 'bayes' or 'union', got {kind!r}")
+    # the ridge posterior of W under a N(0, zeta^2 / lambda) prior: (W_hat - W) phi ~ N(0, zeta^2 ||phi||^2 I)
+    b = None if kind == "theory" else env.cfg.noise_std * bayes_beta(
+        env.obs_dim, cfg.delta, cfg.union_points if kind == "union" else 1)
     return KNRModel(env.features, env.obs_dim, env.act_dim, env.feature_dim, env.cfg.noise_std, lam=cfg.ridge,
                     beta=b, w_norm=w_star_norm(env), delta=cfg.delta).fit(off["s"], off["a"], off["s_next"])
 
@@ -161,8 +164,9 @@ def fit_gp(env: Pendulum, off: dict, cfg: KernelConfig, seed: int, beta: float |
     if kernel is None:
         g = torch.Generator().manual_seed(seed)
         idx = torch.randperm(n, generator=g)[: cfg.gp_hyper_points]
-        kernel = fit_hyperparameters(Kernel(torch.ones(4)), f(s[idx], a[idx]), s2[idx] - s[idx], env.cfg.noise_std)
-    b = bayes_beta(env.obs_dim, cfg.delta) if beta is None else beta
+        kernel = fit_hyperparameters(Kernel(torch.ones(4), 1.0, cfg.gp_kernel), f(s[idx], a[idx]), s2[idx] - s[idx],
+                                     env.cfg.noise_std)
+    b = bayes_beta(env.obs_dim, cfg.delta, cfg.union_points) if beta is None else beta
     return GPModel(kernel, f, env.obs_dim, env.act_dim, env.cfg.noise_std, beta=b, delta=cfg.delta).fit(s, a, s2)
 
 
@@ -172,9 +176,25 @@ def mean_std(x) -> dict:
 
 
 def _milo_return(prep, cfg, seed, model, use_penalty=True) -> tuple:
-    h = run_milo(prep, cfg, seed, use_penalty, model=model)
+    """(last true return, curve, mean penalty over the run, return of the final policy in the model)."""
+    h, pol = run_milo(prep, cfg, seed, use_penalty, model=model, return_policy=True)
     curve = [r["true_return"] for r in h]
-    return curve[-1], curve, float(np.mean([r["mean_penalty"] for r in h]))
+    return curve[-1], curve, float(np.mean([r["mean_penalty"] for r in h])), model_return(prep["env"], model, pol,
+                                                                                          cfg.eval_episodes)
+
+
+@torch.no_grad()
+def model_return(env: Pendulum, model, policy, n: int, seed: int = 12345) -> float:
+    """The policy's return inside the model, from the start states :func:`evaluate_policy` uses.
+
+    Beside the true return it tells model exploitation (a model return far above the true
+    one) from a policy that is simply worse in both.
+    """
+    g = torch.Generator().manual_seed(seed)
+    s0 = env.reset(n, g)
+    mdl = CalibratedModelEnv(model, lambda s, a: torch.zeros(len(s)), env.horizon)
+    b = rollout(mdl, lambda s: policy.act(s, True, g), s0, g)
+    return float(env.reward(b.s, b.a).sum(1).mean())
 
 
 def evaluation_points(d: dict, n_random: int = 2000, seed: int = 0) -> tuple:
@@ -208,7 +228,8 @@ def calibration(task: str, cfg: KernelConfig, make_model, n_offline: int, draws:
 def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None) -> dict:
     task = "pendulum"
     out = {"bc": [], "milo": [], "milo_no_penalty": [], "curves": {"milo": [], "milo_no_penalty": []},
-           "mean_penalty": {"milo": [], "milo_no_penalty": []}, "expert": [], "behaviour": []}
+           "mean_penalty": {"milo": [], "milo_no_penalty": []}, "model_return": {"milo": [], "milo_no_penalty": []},
+           "expert": [], "behaviour": []}
     rcn, share_beyond, beta_theory = [], [], []
     for seed in cfg.seeds:
         d = make_data(task, cfg, seed)
@@ -220,10 +241,11 @@ def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None) -> di
         share_beyond.append(float((d["pool"]["a"].abs() > cfg.torque_limit + 1e-6).double().mean()))
         out["bc"].append(run_bc(d, seed))
         for key, pen in (("milo", True), ("milo_no_penalty", False)):
-            r, curve, mp = _milo_return(d, cfg, seed, m, pen)
+            r, curve, mp, mr = _milo_return(d, cfg, seed, m, pen)
             out[key].append(r)
             out["curves"][key].append(curve)
             out["mean_penalty"][key].append(mp)
+            out["model_return"][key].append(mr)
         out["expert"].append(d["returns"]["expert"])
         out["behaviour"].append(d["returns"]["behaviour"])
         if progress:
@@ -232,6 +254,7 @@ def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None) -> di
     res = {k: mean_std(out[k]) for k in ("bc", "milo", "milo_no_penalty", "expert", "behaviour")}
     res.update({
         "curves": out["curves"], "mean_penalty": out["mean_penalty"],
+        "model_return": {k: mean_std(v) for k, v in out["model_return"].items()},
         "eval_iterations": [i for i in range(1, cfg.iterations + 1) if i % cfg.eval_every == 0 or i == cfg.iterations],
         "relative_condition_number": float(np.mean(rcn)), "relative_condition_number_values": rcn,
         "expert_share_beyond_torque_limit": float(np.mean(share_beyond)),
@@ -240,16 +263,22 @@ def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None) -> di
         "score": "true return of the last iterate (higher is better)",
     })
     env = task_env(task)
-    cal_t = calibration(task, cfg, lambda d, k: fit_knr(d["env"], d["offline"], cfg, "theory"), cfg.n_offline,
-                        cfg.calibration_draws)
-    cal_b = calibration(task, cfg, lambda d, k: fit_knr(d["env"], d["offline"], cfg, "bayes"), cfg.n_offline,
-                        cfg.calibration_draws)
-    res["calibration_violation_rate"] = cal_t["violation_rate"] if cfg.knr_beta == "theory" else cal_b["violation_rate"]
-    res["calibration"] = {"theory": cal_t, "bayes": cal_b, "delta": cfg.delta}
+    cal = {kind: calibration(task, cfg, lambda d, k, kind=kind: fit_knr(d["env"], d["offline"], cfg, kind),
+                             cfg.n_offline, cfg.calibration_draws) for kind in ("theory", "union", "bayes")}
+    res["calibration_violation_rate"] = cal[cfg.knr_beta]["violation_rate"]
+    res["calibration"] = dict(cal, delta=cfg.delta, union_points=cfg.union_points)
+    res["union_beta"] = TASKS["pendulum"].noise_std * bayes_beta(2, cfg.delta, cfg.union_points)
     res["err_o"] = err_o_curve(task, cfg, env)
     if sweeps:
         res["sweeps"] = knr_sweeps(cfg, progress)
     return res
+
+
+def knr_for(n_o: int, noise: float, cfg: KernelConfig, seed: int = 0, return_states: bool = False):
+    """The KNR fitted on n_o transitions of the limited behaviour with scaled noise (for the views)."""
+    d = make_data("pendulum", cfg, seed, n_offline=n_o, noise=noise)
+    m = fit_knr(d["env"], d["offline"], cfg)
+    return (m, d["offline"]["s"]) if return_states else m
 
 
 def cfg_bayes_knr(cfg: KernelConfig) -> float:
@@ -299,21 +328,22 @@ def gp_experiments(cfg: KernelConfig, progress=None) -> dict:
     task = "pendulum_nonknr"
     gcfg = replace(cfg, torque_limit=2.0)          # full actuator: the question here is the model class
     out = {"bc": [], "milo_gp": [], "milo_knr": [], "curves": {"milo_gp": [], "milo_knr": []}, "expert": [],
-           "behaviour": [], "model_error": {"gp": [], "knr": []}}
+           "behaviour": [], "model_error": {"gp": [], "knr": []}, "model_return": {"milo_gp": [], "milo_knr": []}}
     kernels = []
     for seed in cfg.seeds:
         d = make_data(task, gcfg, seed, n_offline=cfg.gp_n_offline)
         gp = fit_gp(d["env"], d["offline"], gcfg, seed)
         kernels.append(gp.kernel.lengthscales.tolist())
-        knr = fit_knr(d["env"], d["offline"], gcfg, "bayes")
+        knr = fit_knr(d["env"], d["offline"], gcfg, "union")
         s, a = d["pool"]["s"], d["pool"]["a"]
         truth = d["env"].mean_next(s, a)
         out["model_error"]["gp"].append(float((gp.predict_mean(s, a) - truth).norm(dim=-1).mean()))
         out["model_error"]["knr"].append(float((knr.predict_mean(s, a) - truth).norm(dim=-1).mean()))
         out["bc"].append(run_bc(d, seed))
         for key, model in (("milo_gp", gp), ("milo_knr", knr)):
-            r, curve, _ = _milo_return(d, gcfg, seed, model, True)
+            r, curve, _, mr = _milo_return(d, gcfg, seed, model, True)
             out[key].append(r)
+            out["model_return"][key].append(mr)
             out["curves"][key].append(curve)
         out["expert"].append(d["returns"]["expert"])
         out["behaviour"].append(d["returns"]["behaviour"])
@@ -323,17 +353,18 @@ def gp_experiments(cfg: KernelConfig, progress=None) -> dict:
     res = {k: mean_std(out[k]) for k in ("bc", "milo_gp", "milo_knr", "expert", "behaviour")}
     res["curves"] = out["curves"]
     res["model_error"] = {k: mean_std(v) for k, v in out["model_error"].items()}
+    res["model_return"] = {k: mean_std(v) for k, v in out["model_return"].items()}
     res["eval_iterations"] = [i for i in range(1, cfg.iterations + 1) if i % cfg.eval_every == 0 or i == cfg.iterations]
     res["lengthscales"] = kernels
     res["score"] = "true return of the last iterate (higher is better)"
     res.update(gp_information(task, gcfg))
     cal = calibration(task, gcfg, lambda d, k: fit_gp(d["env"], d["offline"], gcfg, k), cfg.gp_n_offline,
                       max(5, cfg.calibration_draws // 2))
-    cal_knr = calibration(task, gcfg, lambda d, k: fit_knr(d["env"], d["offline"], gcfg, "bayes"), cfg.gp_n_offline,
+    cal_knr = calibration(task, gcfg, lambda d, k: fit_knr(d["env"], d["offline"], gcfg, "union"), cfg.gp_n_offline,
                           max(5, cfg.calibration_draws // 2))
     res["calibration_violation_rate"] = cal["violation_rate"]
     res["calibration"] = {"gp": cal, "knr_misspecified": cal_knr, "delta": cfg.delta,
-                          "beta": bayes_beta(2, cfg.delta)}
+                          "beta": bayes_beta(2, cfg.delta, cfg.union_points), "union_points": cfg.union_points}
     return res
 
 
@@ -346,16 +377,14 @@ def gp_information(task: str, cfg: KernelConfig) -> dict:
     x = f(d["offline"]["s"], d["offline"]["a"])
     g = torch.Generator().manual_seed(0)
     eig = nystrom_eigenvalues(kern, x[torch.randperm(len(x), generator=g)[:1500]])
-    d_star, info, rff_err = [], [], []
+    d_star, info, info_eig = [], [], []
     for n in cfg.n_o_grid:
         d_star.append(effective_dimension(eig, n, z))
+        # E[I_n] ~ sum_k log(1 + n mu_k / zeta^2) from the same eigenvalues; exact log det up to 4000 points
+        info_eig.append(float(torch.log1p(n * eig / z**2).sum()))
         if n <= 4000:
             m = GPModel(kern, f, 2, 1, z, beta=1.0).fit(d["offline"]["s"][:n], d["offline"]["a"][:n],
                                                         d["offline"]["s_next"][:n])
-            info.append(m.information_gain())
-        else:   # the exact Cholesky grows as n^3: past 4000 the scalable GP's value (checked below)
-            m = RFFGP(kern, f, 2, 1, z, cfg.gp_features, torch.Generator().manual_seed(1), beta=1.0).fit(
-                d["offline"]["s"][:n], d["offline"]["a"][:n], d["offline"]["s_next"][:n])
             info.append(m.information_gain())
     # the scalable variant against the exact posterior, at n = gp_n_offline
     n = cfg.gp_n_offline
@@ -366,8 +395,8 @@ def gp_information(task: str, cfg: KernelConfig) -> dict:
     s, a = d["pool"]["s"][:2000], d["pool"]["a"][:2000]
     (m1, v1), (m2, v2) = ex.posterior(s, a), rf.posterior(s, a)
     scale = float((sl["s_next"] - sl["s"]).std())
-    return {"n_o": cfg.n_o_grid, "d_star": d_star, "information_gain": info,
-            "information_gain_method": ["exact" if n <= 4000 else "random features" for n in cfg.n_o_grid],
+    return {"n_o": cfg.n_o_grid, "d_star": d_star, "information_gain": info_eig,
+            "information_gain_exact": info, "information_gain_exact_n_o": [n for n in cfg.n_o_grid if n <= 4000],
             "nystrom_points": 1500, "eigenvalues": eig[:50].tolist(),
             "scalable_gp": {"n": n, "features": cfg.gp_features,
                             "mean_error_relative": float((m1 - m2).norm(dim=-1).mean() / scale),

@@ -43,7 +43,7 @@ class PendulumConfig:
 
 
 #: The two test beds: the KNR pendulum, and a variant whose dynamics are not linear in phi.
-TASKS = {"pendulum": PendulumConfig(), "pendulum_nonknr": PendulumConfig(drag=0.05, gain_dip=0.6)}
+TASKS = {"pendulum": PendulumConfig(), "pendulum_nonknr": PendulumConfig(drag=0.1, gain_dip=-0.8)}
 
 
 def wrap_angle(theta: torch.Tensor) -> torch.Tensor:

@@ -79,8 +79,10 @@ def run_bc(prep: dict, seed: int, data: str = "expert", epochs: int = 300) -> fl
 
 
 def run_milo(prep: dict, cfg: PendulumMiloConfig, seed: int, use_penalty: bool = True, out_dir=None,
-             model=None) -> list:
-    """MILO on ``prep``'s data with ``model`` (default: its ensemble; a KNR or GP model works alike)."""
+             model=None, return_policy: bool = False):
+    """MILO on ``prep``'s data with ``model`` (default: its ensemble; a KNR or GP model works alike).
+
+    Returns the history (and the final policy with ``return_policy``)."""
     env = prep["env"]
     pol = new_policy(torch.Generator().manual_seed(seed), log_std_init=-0.5)
     val = ValueFunction(2, hidden=(64, 64), features=PendulumFeatures(),
@@ -96,7 +98,8 @@ def run_milo(prep: dict, cfg: PendulumMiloConfig, seed: int, use_penalty: bool =
                       pg=PGConfig(gamma=0.99, gae_lambda=0.95, value_epochs=5, value_lr=1e-3, value_batch=256))
     m = Milo(prep["ensemble"] if model is None else model, prep["offline"], prep["expert"], pol, val, mcfg, eval_fn=evaluate, out_dir=out_dir,
              cost_input_fn=cost_input)
-    return m.run()
+    h = m.run()
+    return (h, pol) if return_policy else h
 
 
 def run_all(cfg: PendulumMiloConfig) -> dict:

@@ -12,14 +12,20 @@ METHOD_COLORS = {
     "bc_offline_expert": "#ff7f0e",
     "milo": "#1f77b4",
     "milo_no_penalty": "#9467bd",
+    "milo_knr": "#1f77b4",
+    "milo_gp": "#2ca02c",
     "bound": "#7f7f7f",
 }
+METHOD_COLORS["bc"] = METHOD_COLORS["bc_expert"]
 METHOD_LABELS = {
     "expert": "expert",
     "bc_expert": "BC (expert data)",
     "bc_offline_expert": "BC (offline + expert)",
     "milo": "MILO",
     "milo_no_penalty": "MILO, no penalty",
+    "milo_knr": "MILO (KNR)",
+    "milo_gp": "MILO (GP)",
+    "bc": "BC (expert data)",
     "bound": "Theorem 1 bound",
 }
 
@@ -28,6 +34,9 @@ METHOD_SHORT = {
     "bc_offline_expert": "BC\noffline+expert",
     "milo": "MILO",
     "milo_no_penalty": "MILO\nno penalty",
+    "milo_knr": "MILO\n(KNR)",
+    "milo_gp": "MILO\n(GP)",
+    "bc": "BC\nexpert",
 }
 
 RC = {

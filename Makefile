@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 export MILO_PRESET ?= smoke
 export PYDEVD_DISABLE_FILE_VALIDATION = 1
 
-.PHONY: install book test unit notebooks book-check render-check tabular-results clean
+.PHONY: install book test unit notebooks book-check render-check tabular-results kernel-results clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -59,6 +59,10 @@ render-check: install
 # The committed tabular results of a preset: make tabular-results MILO_PRESET=cpu
 tabular-results: install
 	$(PY) data_scripts/tabular_experiments.py --preset $(MILO_PRESET) --out results/tabular/$(MILO_PRESET).json
+
+# The committed kernel-chapter results (about an hour on 2 cores): make kernel-results MILO_PRESET=cpu
+kernel-results: install
+	$(PY) data_scripts/kernel_experiments.py --preset $(MILO_PRESET) --out results/kernel/$(MILO_PRESET).json
 
 clean:
 	rm -rf _build

@@ -11,6 +11,11 @@ parts:
     numbered: true
     chapters:
       - file: book/practical_milo
+  - caption: Calibrated models beyond tables
+    numbered: true
+    chapters:
+      - file: book/knr
+      - file: book/gp
   - caption: Appendices
     chapters:
       - file: book/appendix_performance

@@ -29,10 +29,10 @@ from milo_lite.presets import PRESETS, get_preset  # noqa: E402
 from milo_lite.utils import command_line, versions, write_json_atomic  # noqa: E402
 
 
-def run(preset: str, out: Path, progress: bool = True) -> dict:
+def run(preset: str, out: Path, progress: bool = True, threads: int = 2) -> dict:
     cfg = ke.config_for_preset(preset)
     seed_everything(0)      # library calls take explicit generators; this pins anything global
-    torch.set_num_threads(2)
+    torch.set_num_threads(threads)
     partial = out.with_name(out.name + ".partial.json")
     log = out.with_name(out.name + ".log.jsonl")
     state = json.loads(partial.read_text()) if partial.exists() else {}
@@ -73,10 +73,11 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", choices=PRESETS, default=None, help="budget (default: $MILO_PRESET or smoke)")
     ap.add_argument("--out", required=True, help="path of the JSON file to write")
     ap.add_argument("--no-progress", action="store_true", help="no progress lines on stdout")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (1 when sharing the machine)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    res = run(get_preset(args.preset), out, progress=not args.no_progress)
+    res = run(get_preset(args.preset), out, progress=not args.no_progress, threads=args.threads)
     write_json_atomic(out, res)
     out.with_name(out.name + ".partial.json").unlink(missing_ok=True)
     print(f"wrote {out} in {res['wall_time_s']:.1f} s")

@@ -49,7 +49,8 @@ class Kernel:
     def _profile(r2: torch.Tensor, kind: str) -> torch.Tensor:
         if kind == "rbf":
             return torch.exp(-0.5 * r2)
-        r = r2.clamp_min(1e-300).sqrt() * (r2 > 0)
+        # sqrt has an infinite slope at 0 (the diagonal): guard it only when differentiating
+        r = r2.clamp_min(1e-300).sqrt() * (r2 > 0) if r2.requires_grad else r2.sqrt()
         if kind == "matern32":
             return (1 + math.sqrt(3) * r) * torch.exp(-math.sqrt(3) * r)
         return (1 + math.sqrt(5) * r + 5 * r2 / 3) * torch.exp(-math.sqrt(5) * r)
@@ -128,6 +129,13 @@ class _SigmaMixin:
     def sample_next(self, s, a, generator: torch.Generator | None = None) -> torch.Tensor:
         mean = self.predict_mean(s, a)
         return mean + self.noise_std * torch.randn(mean.shape, generator=generator)
+
+    def sample_with_sigma(self, s, a, generator: torch.Generator | None = None):
+        """(s' ~ P_hat(.|s, a), sigma(s, a)) from one posterior evaluation (the rollouts' step)."""
+        mean, var = self.posterior(s, a)
+        s2 = s + mean.float()
+        s2 = s2 + self.noise_std * torch.randn(s2.shape, generator=generator)
+        return s2, (self.beta * var.sqrt() / self.noise_std).float()
 
     @property
     def device(self):

@@ -281,6 +281,14 @@ def knr_for(n_o: int, noise: float, cfg: KernelConfig, seed: int = 0, return_sta
     return (m, d["offline"]["s"]) if return_states else m
 
 
+def gp_for(n_o: int, noise: float, cfg: KernelConfig, seed: int = 0, return_states: bool = False):
+    """The GP fitted on n_o transitions of the non-KNR pendulum's behaviour with scaled noise (for the views)."""
+    gcfg = replace(cfg, torque_limit=2.0, gp_n_offline=n_o)
+    d = make_data("pendulum_nonknr", gcfg, seed, n_offline=n_o, noise=noise)
+    m = fit_gp(d["env"], d["offline"], gcfg, seed)
+    return (m, d["offline"]["s"]) if return_states else m
+
+
 def cfg_bayes_knr(cfg: KernelConfig) -> float:
     return TASKS["pendulum"].noise_std * bayes_beta(2, cfg.delta)
 

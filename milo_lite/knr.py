@@ -54,9 +54,12 @@ class KNRModel:
             raise ValueError(f"delta must lie in (0, 1), got {delta}")
         self.delta = delta
         self._beta = None if beta is None else positive(beta, "beta")
-        d = feature_dim
-        self.Sigma = lam * torch.eye(d, dtype=torch.float64)        # Sigma_n
-        self.B = torch.zeros(obs_dim, d, dtype=torch.float64)       # sum s' phi^T
+        self._reset()
+
+    def _reset(self) -> None:
+        d = self.feature_dim
+        self.Sigma = self.lam * torch.eye(d, dtype=torch.float64)   # Sigma_n
+        self.B = torch.zeros(self.obs_dim, d, dtype=torch.float64)  # sum s' phi^T
         self.n = 0
         self._refresh()
 
@@ -82,7 +85,10 @@ class KNRModel:
         self._refresh()
         return self
 
-    fit = update
+    def fit(self, s, a, s_next) -> "KNRModel":
+        """Fit on these transitions only (forgets earlier data; :meth:`update` adds to it)."""
+        self._reset()
+        return self.update(s, a, s_next)
 
     def _refresh(self) -> None:
         self.L = _cholesky(self.Sigma, "Sigma_n")

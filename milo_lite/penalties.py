@@ -68,8 +68,12 @@ class SigmaPenalty:
     def __init__(self, model):
         self.model = model
 
+    @staticmethod
+    def from_sigma(sigma: torch.Tensor) -> torch.Tensor:
+        return sigma.clamp(max=2.0) / 2
+
     def __call__(self, s, a) -> torch.Tensor:
-        return self.model.sigma(s, a).clamp(max=2.0) / 2
+        return self.from_sigma(self.model.sigma(s, a))
 
 
 class TabularPenalty:

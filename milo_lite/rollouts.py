@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .penalties import EnsembleDiscrepancy
+from .penalties import EnsembleDiscrepancy, SigmaPenalty
 
 
 @dataclass
@@ -118,6 +118,9 @@ class CalibratedModelEnv:
         return s0
 
     def step(self, s, a, generator=None):
+        if isinstance(self.penalty, SigmaPenalty) and hasattr(self.model, "sample_with_sigma"):
+            s2, sig = self.model.sample_with_sigma(s, a, generator)     # one posterior for both (GP)
+            return s2, {"penalty": self.penalty.from_sigma(sig)}
         return self.model.sample_next(s, a, generator), {"penalty": self.penalty(s, a)}
 
     terminated = ModelEnv.terminated

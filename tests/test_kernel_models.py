@@ -51,6 +51,9 @@ def test_incremental_updates_are_exact():
     assert inc.n == batch.n == 300
     assert torch.allclose(inc.W, batch.W, atol=1e-12)
     assert torch.allclose(inc.Sigma, batch.Sigma, atol=1e-9)
+    refit = inc.fit(s[:100], a[:100], s2[:100])           # fit forgets, update adds
+    assert refit.n == 100 and torch.allclose(refit.W, KNRModel(identity_features, 2, 1, 3, 0.1).fit(
+        s[:100], a[:100], s2[:100]).W, atol=1e-12)
 
 
 def test_knr_sigma_on_hand_checked_points():

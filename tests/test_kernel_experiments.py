@@ -1,0 +1,67 @@
+"""The kernel chapters' experiment script at a tiny budget: schema, determinism, resume."""
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from milo_lite import kernel_experiments as ke
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ke.KernelConfig(seeds=[0], iterations=2, eval_every=1, eval_episodes=3, n_o_grid=[250, 500],
+                       calibration_draws=2, n_e_grid=[50], behaviour_grid=["random"], sweep_seeds=[0],
+                       gp_n_offline=200, gp_hyper_points=80, gp_features=100)
+
+
+@pytest.fixture
+def script(monkeypatch):
+    sys.path.insert(0, str(ROOT / "data_scripts"))
+    import kernel_experiments as ks
+    monkeypatch.setattr(ks.ke, "config_for_preset", lambda preset: TINY)
+    yield ks
+    sys.path.remove(str(ROOT / "data_scripts"))
+
+
+def test_script_writes_the_issue_schema_and_is_deterministic(script, tmp_path):
+    outs = []
+    for k in range(2):
+        path = tmp_path / f"run{k}.json"
+        assert script.main(["--preset", "smoke", "--out", str(path), "--no-progress"]) == 0
+        outs.append(json.loads(path.read_text()))
+    r = outs[0]
+    for key in ("preset", "command", "seeds", "wall_time_s", "versions"):
+        assert key in r
+    for m in ("bc", "milo", "milo_no_penalty"):
+        assert set(r["knr"][m]) >= {"mean", "std"}
+    assert isinstance(r["knr"]["density_ratio_finite"], bool) and not r["knr"]["density_ratio_finite"]
+    assert r["knr"]["relative_condition_number"] > 0
+    assert 0 <= r["knr"]["calibration_violation_rate"] <= 1
+    for m in ("bc", "milo_gp", "milo_knr"):
+        assert set(r["gp"][m]) >= {"mean", "std"}
+    assert len(r["gp"]["d_star"]) == len(r["gp"]["n_o"]) == len(r["gp"]["information_gain"]) == 2
+    assert 0 <= r["gp"]["calibration_violation_rate"] <= 1
+    # same seeds, same machine: the same numbers (wall time aside)
+    for part in ("knr", "gp"):
+        a, b = dict(outs[0][part]), dict(outs[1][part])
+        assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def test_script_resumes_after_a_finished_section(script, tmp_path, monkeypatch):
+    path = tmp_path / "r.json"
+    calls = []
+    real = ke.knr_sweeps
+
+    def fail_after_knr(cfg, progress=None):
+        calls.append("sweeps")
+        raise KeyboardInterrupt
+    monkeypatch.setattr(script.ke, "knr_sweeps", fail_after_knr)
+    with pytest.raises(KeyboardInterrupt):
+        script.main(["--preset", "smoke", "--out", str(path), "--no-progress"])
+    partial = json.loads((tmp_path / "r.json.partial.json").read_text())
+    assert list(partial["sections"]) == ["knr"]
+    monkeypatch.setattr(script.ke, "knr_sweeps", real)
+    monkeypatch.setattr(script.ke, "knr_experiments", lambda *a, **k: pytest.fail("finished section rerun"))
+    assert script.main(["--preset", "smoke", "--out", str(path), "--no-progress"]) == 0
+    r = json.loads(path.read_text())
+    assert r["knr"]["bc"] == partial["sections"]["knr"]["bc"] and "sweeps" in r["knr"]
+    assert not (tmp_path / "r.json.partial.json").exists()

@@ -175,12 +175,18 @@ def mean_std(x) -> dict:
     return {"mean": float(x.mean()), "std": float(x.std()), "values": x.tolist()}
 
 
-def _milo_return(prep, cfg, seed, model, use_penalty=True) -> tuple:
-    """(last true return, curve, mean penalty over the run, return of the final policy in the model)."""
+def _milo_return(prep, cfg, seed, model, use_penalty=True) -> dict:
+    """MILO's last true return, its curve, the mean penalty over the run, the final policy's
+    return inside the model, and the share of its (true-rollout) actions beyond ``torque_limit``."""
     h, pol = run_milo(prep, cfg, seed, use_penalty, model=model, return_policy=True)
     curve = [r["true_return"] for r in h]
-    return curve[-1], curve, float(np.mean([r["mean_penalty"] for r in h])), model_return(prep["env"], model, pol,
-                                                                                          cfg.eval_episodes)
+    env = prep["env"]
+    with torch.no_grad():
+        g = torch.Generator().manual_seed(12345)
+        b = rollout(env, lambda s: pol.act(s, True, g), env.reset(cfg.eval_episodes, g), g)
+    return {"final": curve[-1], "curve": curve, "mean_penalty": float(np.mean([r["mean_penalty"] for r in h])),
+            "model_return": model_return(env, model, pol, cfg.eval_episodes),
+            "share_beyond_limit": float((b.a.abs() > cfg.torque_limit + 1e-6).double().mean())}
 
 
 @torch.no_grad()
@@ -229,6 +235,7 @@ def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None) -> di
     task = "pendulum"
     out = {"bc": [], "milo": [], "milo_no_penalty": [], "curves": {"milo": [], "milo_no_penalty": []},
            "mean_penalty": {"milo": [], "milo_no_penalty": []}, "model_return": {"milo": [], "milo_no_penalty": []},
+           "share_beyond_limit": {"milo": [], "milo_no_penalty": []},
            "expert": [], "behaviour": []}
     rcn, share_beyond, beta_theory = [], [], []
     for seed in cfg.seeds:
@@ -241,11 +248,12 @@ def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None) -> di
         share_beyond.append(float((d["pool"]["a"].abs() > cfg.torque_limit + 1e-6).double().mean()))
         out["bc"].append(run_bc(d, seed))
         for key, pen in (("milo", True), ("milo_no_penalty", False)):
-            r, curve, mp, mr = _milo_return(d, cfg, seed, m, pen)
-            out[key].append(r)
-            out["curves"][key].append(curve)
-            out["mean_penalty"][key].append(mp)
-            out["model_return"][key].append(mr)
+            r = _milo_return(d, cfg, seed, m, pen)
+            out[key].append(r["final"])
+            out["curves"][key].append(r["curve"])
+            out["mean_penalty"][key].append(r["mean_penalty"])
+            out["model_return"][key].append(r["model_return"])
+            out["share_beyond_limit"][key].append(r["share_beyond_limit"])
         out["expert"].append(d["returns"]["expert"])
         out["behaviour"].append(d["returns"]["behaviour"])
         if progress:
@@ -255,6 +263,7 @@ def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None) -> di
     res.update({
         "curves": out["curves"], "mean_penalty": out["mean_penalty"],
         "model_return": {k: mean_std(v) for k, v in out["model_return"].items()},
+        "share_beyond_limit": {k: mean_std(v) for k, v in out["share_beyond_limit"].items()},
         "eval_iterations": [i for i in range(1, cfg.iterations + 1) if i % cfg.eval_every == 0 or i == cfg.iterations],
         "relative_condition_number": float(np.mean(rcn)), "relative_condition_number_values": rcn,
         "expert_share_beyond_torque_limit": float(np.mean(share_beyond)),
@@ -321,8 +330,8 @@ def knr_sweeps(cfg: KernelConfig, progress=None) -> dict:
                 d = make_data("pendulum", cfg, seed, **({"n_expert": v} if axis == "n_e" else {"behaviour": v}))
                 m = fit_knr(d["env"], d["offline"], cfg)
                 row["bc"].append(run_bc(d, seed))
-                row["milo"].append(_milo_return(d, cfg, seed, m, True)[0])
-                row["milo_no_penalty"].append(_milo_return(d, cfg, seed, m, False)[0])
+                row["milo"].append(_milo_return(d, cfg, seed, m, True)["final"])
+                row["milo_no_penalty"].append(_milo_return(d, cfg, seed, m, False)["final"])
             for k in row:
                 out[axis][k].append(mean_std(row[k]))
             if progress:
@@ -349,10 +358,10 @@ def gp_experiments(cfg: KernelConfig, progress=None) -> dict:
         out["model_error"]["knr"].append(float((knr.predict_mean(s, a) - truth).norm(dim=-1).mean()))
         out["bc"].append(run_bc(d, seed))
         for key, model in (("milo_gp", gp), ("milo_knr", knr)):
-            r, curve, _, mr = _milo_return(d, gcfg, seed, model, True)
-            out[key].append(r)
-            out["model_return"][key].append(mr)
-            out["curves"][key].append(curve)
+            r = _milo_return(d, gcfg, seed, model, True)
+            out[key].append(r["final"])
+            out["model_return"][key].append(r["model_return"])
+            out["curves"][key].append(r["curve"])
         out["expert"].append(d["returns"]["expert"])
         out["behaviour"].append(d["returns"]["behaviour"])
         if progress:

@@ -38,3 +38,11 @@ def same_length(**tensors) -> int:
     if len(set(lengths.values())) != 1:
         raise ValueError(f"inputs must have the same number of rows, got {lengths}")
     return next(iter(lengths.values()))
+
+
+def cholesky(A: torch.Tensor, what: str, hint: str) -> torch.Tensor:
+    """Lower Cholesky factor of A, or an error naming the matrix and what to change (never NaN)."""
+    L, info = torch.linalg.cholesky_ex(A)
+    if int(info) != 0:
+        raise ValueError(f"{what} is not positive definite (leading minor {int(info)} fails): {hint}")
+    return L

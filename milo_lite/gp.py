@@ -25,7 +25,7 @@ from typing import Callable
 
 import torch
 
-from .checks import as_tensor, positive, same_length
+from .checks import as_tensor, cholesky, positive, same_length
 
 
 # kernels -----------------------------------------------------------------------
@@ -71,11 +71,8 @@ class Kernel:
 
 
 def _chol(A: torch.Tensor, what: str) -> torch.Tensor:
-    L, info = torch.linalg.cholesky_ex(A)
-    if int(info) != 0:
-        raise ValueError(f"{what} is not positive definite (minor {int(info)}): the noise is too small for "
-                         "this kernel or the inputs hold duplicates; raise noise_std or add jitter")
-    return L
+    return cholesky(A, what, "the noise is too small for this kernel or the inputs hold duplicates; "
+                             "raise noise_std or add jitter")
 
 
 def beta_theory(obs_dim: int, n: int, information_gain: float, delta: float = 0.1) -> float:

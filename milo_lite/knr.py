@@ -24,15 +24,7 @@ from typing import Callable
 
 import torch
 
-from .checks import as_tensor, positive, same_length
-
-
-def _cholesky(A: torch.Tensor, what: str) -> torch.Tensor:
-    L, info = torch.linalg.cholesky_ex(A)
-    if int(info) != 0:
-        raise ValueError(f"{what} is not positive definite (leading minor {int(info)} fails): "
-                         "increase the ridge lambda or check the features for NaN or collinear columns")
-    return L
+from .checks import as_tensor, cholesky, positive, same_length
 
 
 class KNRModel:
@@ -91,7 +83,7 @@ class KNRModel:
         return self.update(s, a, s_next)
 
     def _refresh(self) -> None:
-        self.L = _cholesky(self.Sigma, "Sigma_n")
+        self.L = cholesky(self.Sigma, "Sigma_n", "increase the ridge lambda or check the features")
         self.W = torch.cholesky_solve(self.B.T, self.L).T          # (d_S, d)
         self.W32 = self.W.float()
 

@@ -1,0 +1,106 @@
+"""Pick a task's expert and behaviour policies from an expert-training run; write data/<task>/.
+
+    python data_scripts/select_policies.py --task Hopper            # run: runs/experts/Hopper_seed0
+
+- expert: of the three snapshots with the best training-time evaluation, the one with the best
+  mean-action return over 50 episodes (acting by its mean action, as the expert pool does);
+- behaviour_50 / behaviour_25: the snapshots whose sampled-action return (10 episodes) is nearest
+  50% / 25% of the expert's; then evaluated over 50 episodes, sampling actions, as they make data;
+- random: uniform actions.
+Writes data/<task>/policies/<name>.npz and data/<task>/policies.json (returns of all 50 episodes,
+the training command and wall time up to the snapshot, seeds, versions).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from milo_lite.data_policies import DataPolicy, SquashedGaussianMLP  # noqa: E402
+from milo_lite.envs import get_task, make  # noqa: E402
+from milo_lite.mujoco_data import collect  # noqa: E402
+from milo_lite.utils import command_line, versions, write_json_atomic  # noqa: E402
+
+EVAL_SEED = 1_000_000       # evaluation episodes never share reset seeds with the datasets
+SCREEN_SEED = 2_000_000
+
+
+def returns(task, pol: DataPolicy, n: int, seed: int) -> np.ndarray:
+    return collect(task, pol, seed, n_episodes=n)["episode_returns"]
+
+
+def main(argv=None) -> Path:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", required=True)
+    p.add_argument("--run", default=None, help="training folder (default runs/experts/<task>_seed0)")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--screen-episodes", type=int, default=10)
+    p.add_argument("--data-dir", default=str(ROOT / "data"))
+    a = p.parse_args(argv)
+    t0 = time.time()
+    spec = get_task(a.task)
+    run = Path(a.run or ROOT / "runs" / "experts" / f"{spec.name}_seed0")
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if line.strip()]
+    log = [r for r in log if (run / "snapshots" / f"step{r['step']}.npz").exists()]
+    if not log:
+        raise FileNotFoundError(f"{run}: no snapshots with log entries")
+    run_info = json.loads((run / "run.json").read_text()) if (run / "run.json").exists() else {}
+    env = make(spec)
+    low, high = float(env.action_space.low[0]), float(env.action_space.high[0])
+    env.close()
+
+    def policy(step, mode, name):
+        net = None if step is None else SquashedGaussianMLP.load_npz(run / "snapshots" / f"step{step}.npz")
+        return DataPolicy(name, mode, net, spec.act_dim, low, high)
+
+    # expert
+    top = sorted(log, key=lambda r: -r["return_mean"])[:3]
+    evals = {r["step"]: returns(spec.name, policy(r["step"], "mean", "expert"), a.episodes, EVAL_SEED) for r in top}
+    s_exp = max(evals, key=lambda s: evals[s].mean())
+    r_exp = float(evals[s_exp].mean())
+    # behaviour: screen every snapshot with sampled actions
+    screen = {r["step"]: float(returns(spec.name, policy(r["step"], "sample", "screen"), a.screen_episodes,
+                                       SCREEN_SEED).mean()) for r in log}
+    chosen = {"expert": (s_exp, "mean")}
+    for name, frac in (("behaviour_50", 0.5), ("behaviour_25", 0.25)):
+        chosen[name] = (min(screen, key=lambda s: abs(screen[s] - frac * r_exp)), "sample")
+    chosen["random"] = (None, "uniform")
+
+    out = Path(a.data_dir) / spec.name
+    (out / "policies").mkdir(parents=True, exist_ok=True)
+    wall_at = {r["step"]: r["wall_s"] for r in log}
+    entries = {}
+    for name, (step, mode) in chosen.items():
+        rets = evals[step] if name == "expert" else returns(spec.name, policy(step, mode, name), a.episodes, EVAL_SEED)
+        e = {"act": mode, "return_mean": float(rets.mean()), "return_std": float(rets.std()),
+             "episodes": len(rets), "eval_seed": EVAL_SEED, "returns": rets.tolist(),
+             "fraction_of_expert": float(rets.mean() / r_exp)}
+        if step is not None:
+            shutil.copyfile(run / "snapshots" / f"step{step}.npz", out / "policies" / f"{name}.npz")
+            e |= {"file": f"policies/{name}.npz", "snapshot_step": step,
+                  "training_wall_s": wall_at[step], "training_seed": run_info.get("args", {}).get("seed")}
+        entries[name] = e
+        print(f"{spec.name} {name}: {e['return_mean']:.0f} +- {e['return_std']:.0f} "
+              f"({e['fraction_of_expert']:.2f} of expert){'' if step is None else f', step {step}'}")
+    # Table 1 of the paper: Hopper's offline data comes from a ~25% policy, the others' from ~50%
+    meta = {"task": spec.name, "policies": entries,
+            "main_behaviour": "behaviour_25" if spec.name == "Hopper" else "behaviour_50",
+            "training": {"algorithm": "SAC (data_scripts/train_expert.py)",
+                         "command": run_info.get("command"), "args": run_info.get("args"),
+                         "steps": run_info.get("step"), "wall_s": run_info.get("wall_s"),
+                         "curve": [{k: r[k] for k in ("step", "wall_s", "return_mean", "return_std")} for r in log]},
+            "screen_sampled_returns": {str(k): v for k, v in screen.items()},
+            "command": command_line(), "selection_wall_s": time.time() - t0, "versions": versions()}
+    return write_json_atomic(out / "policies.json", meta)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,137 @@
+"""The policies that make the MuJoCo data: experts, behaviour policies, uniform random.
+
+Experts are trained by ``data_scripts/train_expert.py`` (SAC) and stored as npz weights of a
+tanh-squashed Gaussian MLP; ``data/<task>/policies.json`` lists them with their returns.
+A policy is run either by its mean action (``act="mean"``: the experts) or by sampling
+(``act="sample"``: the behaviour policies, whose noise is part of the data's coverage).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+ACT_MODES = ("mean", "sample", "uniform")
+
+
+class SquashedGaussianMLP(nn.Module):
+    """a = scale * tanh(u), u ~ N(mu(s), sigma(s)^2); SAC's actor."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden=(256, 256), act_scale: float = 1.0):
+        super().__init__()
+        layers, d = [], obs_dim
+        for h in hidden:
+            layers += [nn.Linear(d, h), nn.ReLU()]
+            d = h
+        self.body = nn.Sequential(*layers)
+        self.head = nn.Linear(d, 2 * act_dim)
+        self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, tuple(hidden)
+        self.act_scale = float(act_scale)
+
+    def dist(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, log_std = self.head(self.body(s)).chunk(2, dim=-1)
+        return mu, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def sample(self, s: torch.Tensor, generator: torch.Generator | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(action, log-probability of the action), reparameterised."""
+        mu, log_std = self.dist(s)
+        std = log_std.exp()
+        eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+        u = mu + std * eps
+        t = torch.tanh(u)
+        # log N(u) minus the log-Jacobian of a = scale * tanh(u), in a stable form
+        logp = (-0.5 * eps.pow(2) - log_std - 0.5 * np.log(2 * np.pi)).sum(-1)
+        logp = logp - (2 * (np.log(2) - u - nn.functional.softplus(-2 * u))).sum(-1)
+        logp = logp - self.act_dim * np.log(self.act_scale)
+        return self.act_scale * t, logp
+
+    def mean_action(self, s: torch.Tensor) -> torch.Tensor:
+        return self.act_scale * torch.tanh(self.dist(s)[0])
+
+    # npz storage: weights by state-dict name plus the shape, no pickle
+    def save_npz(self, path, **meta) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {f"w/{k}": v.detach().cpu().numpy() for k, v in self.state_dict().items()}
+        arrays["shape"] = np.array([self.obs_dim, self.act_dim, *self.hidden], dtype=np.int64)
+        arrays["act_scale"] = np.array(self.act_scale, dtype=np.float64)
+        arrays["meta"] = np.array(json.dumps(meta))
+        tmp = path.with_name(path.stem + ".tmp.npz")
+        np.savez(tmp, **arrays)
+        tmp.replace(path)
+        return path
+
+    @classmethod
+    def load_npz(cls, path) -> "SquashedGaussianMLP":
+        path = Path(path)
+        if not path.exists():
+            raise FileNotFoundError(f"policy file {path} does not exist")
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                shape = [int(x) for x in z["shape"]]
+                scale = float(z["act_scale"])
+                state = {k[2:]: torch.from_numpy(z[k]) for k in z.files if k.startswith("w/")}
+        except (KeyError, ValueError, OSError) as e:
+            raise ValueError(f"policy file {path} is not a valid policy npz: {e}") from None
+        pol = cls(shape[0], shape[1], tuple(shape[2:]), act_scale=scale)
+        try:
+            pol.load_state_dict(state)
+        except RuntimeError as e:
+            raise ValueError(f"policy file {path}: weights do not match shape {shape}: {e}") from None
+        return pol
+
+
+@dataclass
+class DataPolicy:
+    """A policy as the data scripts run it (``mujoco_data.collect`` draws its noise)."""
+    name: str
+    act_mode: str
+    net: SquashedGaussianMLP | None
+    act_dim: int
+    act_low: float = -1.0
+    act_high: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.act_mode not in ACT_MODES:
+            raise ValueError(f"policy {self.name!r}: act mode must be one of {ACT_MODES}, got {self.act_mode!r}")
+        if self.act_mode != "uniform" and self.net is None:
+            raise ValueError(f"policy {self.name!r}: act mode {self.act_mode!r} needs a network")
+
+
+def load_policies(task: str, data_dir="data") -> dict:
+    """``data/<task>/policies.json``, validated: the dict as written by ``data_scripts``."""
+    path = Path(data_dir) / task / "policies.json"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist: train and select the policies first "
+                                f"(data_scripts/train_expert.py, data_scripts/select_policies.py)")
+    meta = json.loads(path.read_text())
+    for name in ("expert", "behaviour_50", "behaviour_25", "random"):
+        if name not in meta.get("policies", {}):
+            raise ValueError(f"{path}: policy {name!r} is missing (has {sorted(meta.get('policies', {}))})")
+    return meta
+
+
+def load_policy(task: str, name: str, data_dir="data") -> DataPolicy:
+    """One of the task's committed policies ("expert", "behaviour_50", "behaviour_25", "random")."""
+    from .envs import get_task, make
+    meta = load_policies(task, data_dir)
+    entry = meta["policies"].get(name)
+    if entry is None:
+        raise ValueError(f"task {task}: no policy {name!r} (has {sorted(meta['policies'])})")
+    spec = get_task(task)
+    env = make(spec)
+    low, high = float(env.action_space.low[0]), float(env.action_space.high[0])
+    env.close()
+    net = None
+    if entry["act"] != "uniform":
+        net = SquashedGaussianMLP.load_npz(Path(data_dir) / task / entry["file"])
+        if (net.obs_dim, net.act_dim) != (spec.obs_dim, spec.act_dim):
+            raise ValueError(f"{entry['file']}: policy dims ({net.obs_dim}, {net.act_dim}) do not match "
+                             f"task {spec.name} ({spec.obs_dim}, {spec.act_dim})")
+    return DataPolicy(name, entry["act"], net, spec.act_dim, low, high)

@@ -1,0 +1,262 @@
+"""MuJoCo datasets: collect with a data policy, store as npz + JSON, validate, export to Minari.
+
+A dataset file holds transitions in episode order: ``s, a, s_next, r`` (float32) and
+``terminated, truncated`` (bool). An episode ends at a row with ``terminated or truncated``;
+the last row of a file always ends one (a cut episode is marked truncated), so the file
+splits into whole episodes and, inside an episode, ``s_next[i] == s[i+1]``.
+
+Every episode is a pure function of (task, policy, seed, episode index): its reset seed and
+its action noise come from ``SeedSequence([seed, index])``, so the data does not depend on how
+many simulators run side by side.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .data_policies import DataPolicy
+from .envs import get_task, make
+from .utils import write_json_atomic
+
+FLOAT_FIELDS = ("s", "a", "s_next", "r")
+BOOL_FIELDS = ("terminated", "truncated")
+FIELDS = FLOAT_FIELDS + BOOL_FIELDS
+
+
+class DatasetError(ValueError):
+    """A dataset file that does not match what its task and sidecar say."""
+
+
+def _episode_seeds(seed: int, index: int) -> tuple[int, np.random.Generator]:
+    ss = np.random.SeedSequence([seed, index])
+    reset_seed, noise_seed = ss.generate_state(2)
+    return int(reset_seed), np.random.default_rng(int(noise_seed))
+
+
+def _actions(policy: DataPolicy, obs: np.ndarray, rngs: list[np.random.Generator]) -> np.ndarray:
+    k, d = len(obs), policy.act_dim
+    if policy.act_mode == "uniform":
+        u = np.stack([g.random(d) for g in rngs])
+        return (policy.act_low + (policy.act_high - policy.act_low) * u).astype(np.float32)
+    with torch.no_grad():
+        s = torch.as_tensor(obs, dtype=torch.float32)
+        mu, log_std = policy.net.dist(s)
+        if policy.act_mode == "sample":
+            eps = torch.as_tensor(np.stack([g.standard_normal(d) for g in rngs]), dtype=torch.float32)
+            mu = mu + log_std.exp() * eps
+        a = policy.net.act_scale * torch.tanh(mu)
+    return a.numpy().astype(np.float32)
+
+
+def collect(task: str, policy: DataPolicy, seed: int, *, n_transitions: int | None = None,
+            n_episodes: int | None = None, n_envs: int = 16, progress: bool = False) -> dict:
+    """Episodes 0, 1, ... of ``policy`` in the simulator, until ``n_episodes`` or ``n_transitions``.
+
+    Returns the dataset arrays (FIELDS) plus ``episode_returns`` and ``episode_lengths`` of the
+    whole episodes kept (a final episode cut at ``n_transitions`` is not among them)."""
+    if (n_transitions is None) == (n_episodes is None):
+        raise ValueError("give exactly one of n_transitions and n_episodes")
+    if (n_transitions or n_episodes) <= 0:
+        raise ValueError(f"n_transitions/n_episodes must be positive, got {n_transitions or n_episodes}")
+    spec = get_task(task)
+    envs = [make(spec) for _ in range(n_envs)]
+    done_eps: dict[int, dict] = {}
+    slots: list[dict | None] = [None] * n_envs
+    next_index, total = 0, 0
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+        bar = tqdm(total=n_transitions or n_episodes, desc=f"{spec.name} {policy.name}", mininterval=2)
+
+    def want_more() -> bool:
+        if n_episodes is not None:
+            return next_index < n_episodes
+        return total < n_transitions
+
+    def start(i: int):
+        nonlocal next_index
+        reset_seed, g = _episode_seeds(seed, next_index)
+        o, _ = envs[i].reset(seed=reset_seed)
+        slots[i] = {"index": next_index, "rng": g, "o": o, "rows": []}
+        next_index += 1
+
+    for i in range(n_envs):
+        if want_more():
+            start(i)
+    while any(s is not None for s in slots):
+        live = [i for i, s in enumerate(slots) if s is not None]
+        acts = _actions(policy, np.stack([slots[i]["o"] for i in live]), [slots[i]["rng"] for i in live])
+        for i, a in zip(live, acts):
+            sl = slots[i]
+            o2, r, term, trunc, _ = envs[i].step(a)
+            sl["rows"].append((sl["o"], a, o2, r, term, trunc))
+            sl["o"] = o2
+            if term or trunc:
+                done_eps[sl["index"]] = sl
+                total += len(sl["rows"])
+                if bar is not None:
+                    bar.update(len(sl["rows"]) if n_transitions else 1)
+                slots[i] = None
+                if want_more():
+                    start(i)
+    if bar is not None:
+        bar.close()
+    for e in envs:
+        e.close()
+
+    cols = {f: [] for f in FIELDS}
+    returns, lengths, kept = [], [], 0
+    for idx in sorted(done_eps):
+        rows = done_eps[idx]["rows"]
+        if n_transitions is not None and kept >= n_transitions:
+            break
+        if n_transitions is not None and kept + len(rows) > n_transitions:
+            rows = rows[: n_transitions - kept]
+            rows[-1] = rows[-1][:5] + (True,)  # cut: the episode is truncated here
+        else:
+            returns.append(float(sum(r[3] for r in rows)))
+            lengths.append(len(rows))
+        for f, col in zip(FIELDS, zip(*rows)):
+            cols[f].append(np.asarray(col))
+        kept += len(rows)
+    out = {f: np.concatenate(cols[f]).astype(np.float32 if f in FLOAT_FIELDS else bool) for f in FIELDS}
+    out["episode_returns"] = np.asarray(returns, dtype=np.float64)
+    out["episode_lengths"] = np.asarray(lengths, dtype=np.int64)
+    return out
+
+
+def array_digest(arrays: dict) -> dict:
+    """sha256 of each array's bytes (with dtype and shape): what 'byte-identical' is checked on."""
+    out = {}
+    for k in sorted(arrays):
+        x = np.ascontiguousarray(arrays[k])
+        h = hashlib.sha256(f"{x.dtype.str}{x.shape}".encode())
+        h.update(x.tobytes())
+        out[k] = h.hexdigest()
+    return out
+
+
+def save(path, arrays: dict, meta: dict) -> Path:
+    """PATH.npz (no pickle) and PATH.json, each written atomically; the sidecar gets the digests."""
+    path = Path(path).with_suffix("")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = {f: arrays[f] for f in FIELDS}
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez(tmp, **data)
+    os.replace(tmp, path.with_suffix(".npz"))
+    write_json_atomic(path.with_suffix(".json"), {**meta, "n_transitions": int(len(data["s"])),
+                                                  "sha256": array_digest(data)})
+    return path.with_suffix(".npz")
+
+
+def load(path, task: str, check_digest: bool = True) -> dict:
+    """Load and validate a dataset for ``task``; a clear DatasetError names the file and field."""
+    spec = get_task(task)
+    npz = Path(path).with_suffix(".npz")
+    if not npz.exists():
+        raise FileNotFoundError(f"dataset {npz} does not exist (make it with data_scripts/make_datasets.py)")
+    try:
+        with np.load(npz, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except (ValueError, OSError, EOFError) as e:  # truncated or not a zip
+        raise DatasetError(f"{npz}: cannot be read as npz ({type(e).__name__}: {e})") from None
+    except Exception as e:  # zipfile.BadZipFile, CRC errors in a damaged member
+        raise DatasetError(f"{npz}: damaged file ({type(e).__name__}: {e})") from None
+    dims = {"s": spec.obs_dim, "a": spec.act_dim, "s_next": spec.obs_dim}
+    n = None
+    for f in FIELDS:
+        if f not in data:
+            raise DatasetError(f"{npz}: field {f!r} is missing (has {sorted(data)})")
+        x = data[f]
+        want = np.float32 if f in FLOAT_FIELDS else np.bool_
+        if x.dtype != want:
+            raise DatasetError(f"{npz}: field {f!r} has dtype {x.dtype}, expected {np.dtype(want)}")
+        shape = (n if n is not None else x.shape[0],) + ((dims[f],) if f in dims else ())
+        if x.shape != shape:
+            what = f"(N, {dims[f]})" if f in dims else "(N,)"
+            raise DatasetError(f"{npz}: field {f!r} has shape {x.shape}, expected {what} with N = "
+                               f"{shape[0]} for task {spec.name}")
+        if f in FLOAT_FIELDS and not np.isfinite(x).all():
+            bad = int((~np.isfinite(x)).any(axis=tuple(range(1, x.ndim))).argmax())
+            raise DatasetError(f"{npz}: field {f!r} has NaN or infinite entries (first at row {bad})")
+        n = x.shape[0]
+    if n == 0:
+        raise DatasetError(f"{npz}: the dataset is empty")
+    ends = data["terminated"] | data["truncated"]
+    if not ends[-1]:
+        raise DatasetError(f"{npz}: the last row does not end an episode (file truncated?)")
+    inside = ~ends[:-1]
+    if not np.array_equal(data["s_next"][:-1][inside], data["s"][1:][inside]):
+        row = int(np.flatnonzero(inside & (data["s_next"][:-1] != data["s"][1:]).any(1))[0])
+        raise DatasetError(f"{npz}: s_next[{row}] != s[{row + 1}] inside an episode (rows reordered or damaged)")
+    side = npz.with_suffix(".json")
+    meta = json.loads(side.read_text()) if side.exists() else {}
+    if meta.get("task", spec.name) != spec.name:
+        raise DatasetError(f"{side}: task is {meta['task']!r}, expected {spec.name!r}")
+    if check_digest and "sha256" in meta:
+        got = array_digest({f: data[f] for f in FIELDS})
+        for f in FIELDS:
+            if meta["sha256"].get(f) != got[f]:
+                raise DatasetError(f"{npz}: field {f!r} does not match the sha256 in {side.name}")
+    data["meta"] = meta
+    return data
+
+
+def episodes(data: dict) -> list[slice]:
+    """The row slices of the episodes in a dataset."""
+    ends = np.flatnonzero(data["terminated"] | data["truncated"]) + 1
+    starts = np.concatenate([[0], ends[:-1]])
+    return [slice(int(a), int(b)) for a, b in zip(starts, ends)]
+
+
+def subsample_pairs(data: dict, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """n (s, a) pairs drawn uniformly with replacement from every transition (the authors' rule)."""
+    idx = rng.integers(0, len(data["s"]), n)
+    return data["s"][idx], data["a"][idx]
+
+
+# ---- Minari (optional: pip install "milo_lite[minari]") ----------------------------------
+
+def to_minari(data: dict, dataset_id: str, task: str, **info):
+    """Write a dataset to Minari's local store ($MINARI_DATASETS_PATH); returns the MinariDataset."""
+    import gymnasium as gym
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    spec = get_task(task)
+    env = make(spec)
+    obs_space = gym.spaces.Box(-np.inf, np.inf, (spec.obs_dim,), np.float32)
+    act_space = gym.spaces.Box(env.action_space.low, env.action_space.high, dtype=np.float32)
+    env.close()
+    buffers = []
+    for k, sl in enumerate(episodes(data)):
+        obs = np.concatenate([data["s"][sl], data["s_next"][sl][-1:]])
+        buffers.append(EpisodeBuffer(id=k, observations=obs, actions=data["a"][sl],
+                                     rewards=data["r"][sl], terminations=data["terminated"][sl],
+                                     truncations=data["truncated"][sl], infos={}))
+    with warnings.catch_warnings():  # minari warns about every unset optional field (permalink, email, env spec)
+        warnings.simplefilter("ignore", UserWarning)
+        return minari.create_dataset_from_buffers(
+            dataset_id, buffers, env=None, observation_space=obs_space, action_space=act_space,
+            algorithm_name=info.get("algorithm_name", "milo_lite data policy"),
+            description=info.get("description", f"MILO {spec.name} data made by milo_lite"),
+            author=info.get("author", "milo_lite"), data_format=info.get("data_format", "hdf5"))
+
+
+def from_minari(dataset_id: str) -> dict:
+    """Read a Minari dataset back into the npz layout (FIELDS)."""
+    import minari
+    ds = minari.load_dataset(dataset_id)
+    cols = {f: [] for f in FIELDS}
+    for ep in ds.iterate_episodes():
+        obs = np.asarray(ep.observations)
+        cols["s"].append(obs[:-1]), cols["s_next"].append(obs[1:])
+        cols["a"].append(np.asarray(ep.actions)), cols["r"].append(np.asarray(ep.rewards))
+        cols["terminated"].append(np.asarray(ep.terminations)), cols["truncated"].append(np.asarray(ep.truncations))
+    return {f: np.concatenate(cols[f]).astype(np.float32 if f in FLOAT_FIELDS else bool) for f in FIELDS}

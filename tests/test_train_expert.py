@@ -37,7 +37,9 @@ def test_resume_equals_uninterrupted(tmp_path):
     assert wa.keys() == wb.keys()
     for k in wa:
         np.testing.assert_array_equal(wa[k], wb[k], err_msg=k)
-    assert (tmp_path / "a" / "log.jsonl").read_text() == (tmp_path / "b" / "log.jsonl").read_text()
+    rows = [[{k: v for k, v in json.loads(x).items() if k != "wall_s"}
+             for x in (tmp_path / r / "log.jsonl").read_text().splitlines()] for r in "ab"]
+    assert rows[0] == rows[1]   # same evaluations, no duplicated rows (wall time aside)
     steps = [json.loads(x)["step"] for x in (tmp_path / "b" / "log.jsonl").read_text().splitlines()]
     assert steps == [400, 800]
     pol = SquashedGaussianMLP.load_npz(tmp_path / "a" / "snapshots" / "step800.npz")
@@ -56,6 +58,7 @@ def test_exported_actor_folds_the_normaliser():
     import torch
     spec = importlib.util.spec_from_file_location("train_expert", ROOT / "data_scripts" / "train_expert.py")
     te = importlib.util.module_from_spec(spec)
+    sys.modules["train_expert"] = te  # dataclasses look their module up there
     spec.loader.exec_module(te)
     actor = te.NormalizedActor(SquashedGaussianMLP(5, 2, (8, 8)))
     actor.mean.copy_(torch.randn(5)), actor.std.copy_(torch.rand(5) + 0.1)

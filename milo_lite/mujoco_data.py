@@ -221,6 +221,89 @@ def subsample_pairs(data: dict, n: int, rng: np.random.Generator) -> tuple[np.nd
     return data["s"][idx], data["a"][idx]
 
 
+# ---- the datasets of a task ------------------------------------------------------------
+
+OFFLINE_SIZE = {"smoke": 10_000, "cpu": 1_000_000, "paper": 1_000_000}
+EXPERT_EPISODES = 100
+OFFLINE_POLICIES = ("behaviour_50", "behaviour_25", "random")
+# a separate seed stream per file, so no two files share an episode
+STREAM = {"expert_pool": 0, "offline_behaviour_50": 1, "offline_behaviour_25": 2, "offline_random": 3}
+
+
+def _file_sha256(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, offline_size: int | None = None,
+                  expert_episodes: int | None = None, reuse: bool = True, progress: bool = False,
+                  command: str | None = None) -> dict[str, Path]:
+    """The expert pool and the three offline datasets of ``task`` under data/<task>/<preset>/.
+
+    A file whose sidecar says it was made from the same policy file, seed and size is reused
+    (after validation); anything else is regenerated."""
+    from .data_policies import load_policies, load_policy
+    from .utils import command_line, versions
+    import time
+    spec = get_task(task)
+    data_dir = Path(data_dir)
+    meta_pol = load_policies(spec.name, data_dir)
+    out = data_dir / spec.name / preset
+    jobs = [("expert_pool", "expert", {"n_episodes": expert_episodes or EXPERT_EPISODES})]
+    jobs += [(f"offline_{p}", p, {"n_transitions": offline_size or OFFLINE_SIZE[preset]}) for p in OFFLINE_POLICIES]
+    written = {}
+    for fname, pname, size in jobs:
+        entry = meta_pol["policies"][pname]
+        file_seed = seed * 10 + STREAM[fname]
+        pol_sha = _file_sha256(data_dir / spec.name / entry["file"]) if "file" in entry else None
+        key = {"task": spec.name, "policy": pname, "policy_sha256": pol_sha, "file_seed": file_seed, **size}
+        side = out / f"{fname}.json"
+        if reuse and side.exists() and (out / f"{fname}.npz").exists():
+            old = json.loads(side.read_text())
+            if all(old.get(k) == v for k, v in key.items()):
+                load(out / fname, spec.name)   # validated, or an error naming the problem
+                written[fname] = out / f"{fname}.npz"
+                continue
+        t0 = time.time()
+        data = collect(spec.name, load_policy(spec.name, pname, data_dir), file_seed, progress=progress, **size)
+        rets = data["episode_returns"]
+        meta = {**key, "kind": "expert" if fname == "expert_pool" else "offline", "act": entry["act"],
+                "policy_return_mean": entry["return_mean"], "preset": preset, "seed": seed,
+                "episodes_complete": int(len(rets)),
+                "episode_return_mean": float(rets.mean()) if len(rets) else None,
+                "episode_return_std": float(rets.std()) if len(rets) else None,
+                "episode_returns": rets.tolist() if fname == "expert_pool" else None,
+                "command": command or command_line(), "wall_s": time.time() - t0, "versions": versions()}
+        written[fname] = save(out / fname, data, meta)
+    return written
+
+
+def load_task_data(task: str, preset: str, data_dir="data") -> dict[str, dict]:
+    """Every dataset of a task (expert_pool, offline_*) as made by ``make_datasets``."""
+    out = Path(data_dir) / get_task(task).name / preset
+    return {f: load(out / f, task) for f in STREAM}
+
+
+def coverage_mmd(expert_sa: np.ndarray, offline_sa: np.ndarray, generator: torch.Generator,
+                 n_features: int = 512, q: float = 0.1, max_points: int = 20_000) -> float:
+    """RFF-MMD between expert and offline (s, a), on inputs standardised by the offline data.
+
+    The bandwidth is the q-quantile of expert pairwise distances, as MILO's cost uses; up to
+    ``max_points`` rows of each side are used (uniformly drawn)."""
+    from .mmd import RandomFourierFeatures, mmd, quantile_bandwidth
+    x_e = torch.as_tensor(expert_sa, dtype=torch.float64)
+    x_o = torch.as_tensor(offline_sa, dtype=torch.float64)
+    if x_e.ndim != 2 or x_o.ndim != 2 or x_e.shape[1] != x_o.shape[1]:
+        raise ValueError(f"expert and offline (s, a) must be (N, d) with the same d, got "
+                         f"{tuple(x_e.shape)} and {tuple(x_o.shape)}")
+    pick = lambda x: x[torch.randperm(len(x), generator=generator)[:max_points]]
+    x_e, x_o = pick(x_e), pick(x_o)
+    mu, sd = x_o.mean(0), x_o.std(0).clamp_min(1e-6)
+    x_e, x_o = (x_e - mu) / sd, (x_o - mu) / sd
+    bw = quantile_bandwidth(x_e, q, generator=generator)
+    rff = RandomFourierFeatures.create(x_e.shape[1], n_features, bw, generator, dtype=torch.float64)
+    return mmd(rff(x_o), rff(x_e))
+
+
 # ---- Minari (optional: pip install "milo_lite[minari]") ----------------------------------
 
 def to_minari(data: dict, dataset_id: str, task: str, **info):

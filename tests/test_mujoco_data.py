@@ -206,12 +206,18 @@ def test_scripts_select_and_make_datasets_deterministic(tmp_path):
         shutil.rmtree(data / "Hopper" / "smoke", ignore_errors=True)
         subprocess.run([py, "data_scripts/make_datasets.py", "--task", "Hopper", "--preset", "smoke",
                         "--data-dir", str(data), "--offline-size", "300", "--expert-episodes", "3",
-                        "--no-progress"], cwd=ROOT, check=True, capture_output=True)
+                        "--no-progress", "--no-reuse"], cwd=ROOT, check=True, capture_output=True)
         files = sorted((data / "Hopper" / "smoke").glob("*.npz"))
         assert [f.stem for f in files] == ["expert_pool", "offline_behaviour_25", "offline_behaviour_50",
                                            "offline_random"]
         digests.append({f.stem: md.array_digest({k: md.load(f, "Hopper")[k] for k in md.FIELDS}) for f in files})
     assert digests[0] == digests[1]
+    # a rerun without --no-reuse keeps the valid files (same size, seed and policy)
+    stamp = {f: f.stat().st_mtime_ns for f in (data / "Hopper" / "smoke").glob("*.npz")}
+    subprocess.run([py, "data_scripts/make_datasets.py", "--task", "Hopper", "--preset", "smoke",
+                    "--data-dir", str(data), "--offline-size", "300", "--expert-episodes", "3",
+                    "--no-progress"], cwd=ROOT, check=True, capture_output=True)
+    assert stamp == {f: f.stat().st_mtime_ns for f in (data / "Hopper" / "smoke").glob("*.npz")}
     pool = md.load(data / "Hopper" / "smoke" / "expert_pool", "Hopper")
     assert len(md.episodes(pool)) == 3 and pool["meta"]["policy"] == "expert"
 
@@ -249,3 +255,26 @@ def test_torch_reward_and_termination_on_every_policy_level(task):
         r = envs.reward_fn(task)(s, a, s2)
         torch.testing.assert_close(r, torch.as_tensor(d["r"], dtype=torch.float64), rtol=1e-5, atol=2e-3)
         assert torch.equal(envs.termination_fn(task)(s2), torch.as_tensor(d["terminated"]))
+
+
+def test_coverage_mmd_matches_the_exact_kernel_mmd():
+    from milo_lite.mmd import quantile_bandwidth, rbf_kernel
+    g = np.random.default_rng(0)
+    off = g.normal(size=(600, 4))
+    exp_ = g.normal(size=(400, 4)) + np.array([1.0, 0, 0, 0])
+    est = md.coverage_mmd(exp_, off, torch.Generator().manual_seed(1), n_features=20_000)
+    # the same standardisation and bandwidth, then the exact (biased) MMD with the RBF kernel
+    x_o = torch.as_tensor(off); x_e = torch.as_tensor(exp_)
+    mu, sd = x_o.mean(0), x_o.std(0)
+    x_o, x_e = (x_o - mu) / sd, (x_e - mu) / sd
+    gen = torch.Generator().manual_seed(1)
+    pe, po = torch.randperm(400, generator=gen), torch.randperm(600, generator=gen)  # the draws inside
+    x_e, x_o = x_e[pe], x_o[po]
+    bw = quantile_bandwidth(x_e, 0.1, generator=gen)
+    k = lambda a, b: rbf_kernel(a, b, bw).mean()
+    exact = float((k(x_e, x_e) + k(x_o, x_o) - 2 * k(x_e, x_o)).sqrt())
+    assert est == pytest.approx(exact, rel=0.05)
+    same = md.coverage_mmd(off[:300], off[300:], torch.Generator().manual_seed(1), n_features=20_000)
+    assert same < 0.5 * est
+    with pytest.raises(ValueError, match="same d"):
+        md.coverage_mmd(exp_, off[:, :3], torch.Generator())

@@ -16,6 +16,10 @@ parts:
     chapters:
       - file: book/knr
       - file: book/gp
+  - caption: MILO on MuJoCo
+    numbered: true
+    chapters:
+      - file: book/data
   - caption: Appendices
     chapters:
       - file: book/appendix_performance

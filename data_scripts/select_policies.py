@@ -71,7 +71,8 @@ def main(argv=None) -> Path:
                                        SCREEN_SEED).mean()) for r in log}
     chosen = {"expert": (s_exp, "mean")}
     for name, frac in (("behaviour_50", 0.5), ("behaviour_25", 0.25)):
-        chosen[name] = (min(screen, key=lambda s: abs(screen[s] - frac * r_exp)), "sample")
+        free = [s for s in screen if s not in {c[0] for c in chosen.values()}] or list(screen)
+        chosen[name] = (min(free, key=lambda s: abs(screen[s] - frac * r_exp)), "sample")
     chosen["random"] = (None, "uniform")
 
     out = Path(a.data_dir) / spec.name
@@ -95,7 +96,9 @@ def main(argv=None) -> Path:
             "main_behaviour": "behaviour_25" if spec.name == "Hopper" else "behaviour_50",
             "training": {"algorithm": "SAC (data_scripts/train_expert.py)",
                          "command": run_info.get("command"), "args": run_info.get("args"),
-                         "steps": run_info.get("step"), "wall_s": run_info.get("wall_s"),
+                         # without run.json (a run still going) the last evaluation stands in
+                         "steps": run_info.get("step", log[-1]["step"]),
+                         "wall_s": run_info.get("wall_s", log[-1]["wall_s"]),
                          "curve": [{k: r[k] for k in ("step", "wall_s", "return_mean", "return_std")} for r in log]},
             "screen_sampled_returns": {str(k): v for k, v in screen.items()},
             "command": command_line(), "selection_wall_s": time.time() - t0, "versions": versions()}

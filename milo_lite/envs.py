@@ -372,6 +372,7 @@ def render_frames(env: MiloEnv | str, policy_fn: Callable[[np.ndarray], Any], n_
     try:
         obs, _ = r_env.reset(seed=seed)
         try:
+            _track_root(r_env)
             frames = [r_env.render()]
         except Exception as e:  # GL backends fail with assorted exception types
             raise RenderError(f"rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
@@ -385,3 +386,16 @@ def render_frames(env: MiloEnv | str, policy_fn: Callable[[np.ndarray], Any], n_
     finally:
         if own:
             r_env.close()
+
+
+def _track_root(env: MiloEnv) -> None:
+    """Make the camera follow the robot. gymnasium's v5 configs set ``trackbodyid`` but leave the
+    camera free, so a running robot leaves the picture after a second."""
+    renderer = env.sim.mujoco_renderer
+    cam = renderer._get_viewer("rgb_array").cam
+    if renderer.camera_id not in (None, -1):
+        return  # the user chose a fixed camera of the model
+    renderer.camera_id = None  # -1 would reset the camera to free on every frame
+    cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
+    if cam.trackbodyid < 1:
+        cam.trackbodyid = 1  # the root body (torso) in all five models

@@ -343,3 +343,9 @@ def from_minari(dataset_id: str) -> dict:
         cols["a"].append(np.asarray(ep.actions)), cols["r"].append(np.asarray(ep.rewards))
         cols["terminated"].append(np.asarray(ep.terminations)), cols["truncated"].append(np.asarray(ep.truncations))
     return {f: np.concatenate(cols[f]).astype(np.float32 if f in FLOAT_FIELDS else bool) for f in FIELDS}
+
+
+def policy_fn(policy: DataPolicy, seed: int = 0):
+    """obs -> action for one simulator (e.g. ``envs.render_frames``), noise from its own generator."""
+    rng = np.random.default_rng(seed)
+    return lambda obs: _actions(policy, np.asarray(obs)[None], [rng])[0]

@@ -79,7 +79,8 @@ class Milo:
 
     def __init__(self, model, offline: dict, expert: dict, policy: GaussianPolicy,
                  value: ValueFunction, cfg: MiloConfig, terminated_fn=None, eval_fn=None,
-                 out_dir=None, max_state_norm: float | None = None, cost_input_fn=None):
+                 out_dir=None, max_state_norm: float | None = None, cost_input_fn=None,
+                 bc_expert: dict | None = None):
         positive(cfg.iterations, "iterations")
         positive(cfg.rollouts_per_iter, "rollouts_per_iter")
         if not 0 <= cfg.lambda_penalty <= 1:
@@ -92,6 +93,11 @@ class Milo:
         self.exp_s = as_tensor(expert["s"], "expert states", ndim=2, dim=ds, device=dev)
         self.exp_a = as_tensor(expert["a"], "expert actions", ndim=2, dim=da, device=dev)
         same_length(expert_states=self.exp_s, expert_actions=self.exp_a)
+        # the BC regulariser's pairs: the same as the cost's, or a separate draw (the authors' code)
+        bc = expert if bc_expert is None else bc_expert
+        self.bc_s = as_tensor(bc["s"], "BC expert states", ndim=2, dim=ds, device=dev)
+        self.bc_a = as_tensor(bc["a"], "BC expert actions", ndim=2, dim=da, device=dev)
+        same_length(bc_expert_states=self.bc_s, bc_expert_actions=self.bc_a)
         if policy.obs_dim != ds or policy.act_dim != da:
             raise ValueError(f"policy is ({policy.obs_dim}, {policy.act_dim}), data is ({ds}, {da})")
         self.cfg, self.policy, self.value, self.eval_fn = cfg, policy, value, eval_fn
@@ -164,7 +170,7 @@ class Milo:
         b = batch.extra["penalty"] if cfg.use_penalty else torch.zeros_like(f)
         cost = mmd.milo_cost(f, b, cfg.lambda_penalty, cfg.cost_clip)
         info = policy_update(self.policy, self.value, batch, -cost, cfg.npg, cfg.pg,
-                             self.exp_s, self.exp_a, self.gen)
+                             self.bc_s, self.bc_a, self.gen)
         row = {"iteration": self.iteration + 1, "mmd": mmd.mmd(phi[m], self.phi_expert),
                "mean_penalty": float(batch.extra["penalty"][m].mean()),
                "mean_cost": float(cost[m].mean()), "model_steps": batch.n_steps,

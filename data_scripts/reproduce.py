@@ -1,0 +1,99 @@
+"""MILO and its baselines on the MuJoCo tasks, from the regenerated data.
+
+    python data_scripts/make_datasets.py --task Hopper --preset smoke          # the data first
+    python data_scripts/reproduce.py run --task Hopper --method milo --seed 0 --preset smoke
+    python data_scripts/reproduce.py summary --task Hopper --preset smoke
+
+`run` writes results/<task>/<preset>/<method>_seed<K>.json (atomically): the curve (iteration,
+real-simulator return mean/std over the evaluation episodes, model MMD, mean penalty, wall
+time), the final score of the LAST iterate (raw and normalised), config, preset, command,
+versions. Checkpoints live in results/<task>/scratch/ (not committed): a killed run resumes.
+`summary` writes results/<task>/<preset>/summary.json: per method the mean and std of the final
+normalised scores over the seeds found, with the paper's number beside ours where it gives one.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from milo_lite import seed_everything  # noqa: E402
+from milo_lite import mujoco_experiments as mx  # noqa: E402
+from milo_lite.envs import get_task  # noqa: E402
+from milo_lite.presets import PRESETS, get_preset  # noqa: E402
+from milo_lite.utils import command_line, read_json, versions, write_json_atomic  # noqa: E402
+
+
+def cmd_run(a) -> Path:
+    torch.set_num_threads(a.threads)
+    preset = get_preset(a.preset)
+    spec = get_task(a.task)
+    seed_everything(a.seed)
+    out = Path(a.results) / spec.name / preset / f"{a.method}_seed{a.seed}.json"
+    scratch = Path(a.results) / spec.name / "scratch" / preset
+    t0 = time.time()
+    res = mx.run(spec.name, a.method, a.seed, preset, data_dir=a.data_dir, scratch=scratch, progress=not a.no_progress)
+    res |= {"command": command_line(), "versions": versions(), "wall_s": time.time() - t0,
+            "threads": a.threads}
+    write_json_atomic(out, res)
+    f = res["final"]
+    print(f"{spec.name} {a.method} seed {a.seed}: return {f['return_mean']:.0f} ± {f['return_std']:.0f} "
+          f"(normalised {f['normalized']:.2f}) -> {out}")
+    return out
+
+
+def cmd_summary(a) -> Path:
+    preset = get_preset(a.preset)
+    spec = get_task(a.task)
+    folder = Path(a.results) / spec.name / preset
+    rows = {}
+    for m in mx.METHODS:
+        files = sorted(folder.glob(f"{m}_seed*.json"))
+        if not files:
+            continue
+        res = [read_json(f) for f in files]
+        sc = np.array([r["final"]["normalized"] for r in res])
+        sr = np.array([r["final"]["normalized_random"] for r in res])
+        rows[m] = {"seeds": [r["seed"] for r in res], "normalized_mean": float(sc.mean()),
+                   "normalized_std": float(sc.std()), "normalized_random_mean": float(sr.mean()),
+                   "normalized_random_std": float(sr.std()),
+                   "return_mean": float(np.mean([r["final"]["return_mean"] for r in res])),
+                   "files": [f.name for f in files]}
+        if m == "milo" and spec.name in mx.PAPER_MILO_SCORE:
+            rows[m]["paper_normalized"] = mx.PAPER_MILO_SCORE[spec.name]
+    out = write_json_atomic(folder / "summary.json", {"task": spec.name, "preset": preset, "methods": rows,
+                                                      "command": command_line(), "versions": versions()})
+    for m, r in rows.items():
+        print(f"{spec.name} {m}: {r['normalized_mean']:.2f} ± {r['normalized_std']:.2f} over seeds {r['seeds']}")
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("--task", required=True)
+    r.add_argument("--method", required=True, choices=mx.METHODS)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--threads", type=int, default=2)
+    r.add_argument("--no-progress", action="store_true")
+    s = sub.add_parser("summary")
+    s.add_argument("--task", required=True)
+    for q in (r, s):
+        q.add_argument("--preset", default=None, choices=PRESETS)
+        q.add_argument("--results", default=str(ROOT / "results"))
+        q.add_argument("--data-dir", default=str(ROOT / "data"))
+    a = p.parse_args(argv)
+    return cmd_run(a) if a.cmd == "run" else cmd_summary(a)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,256 @@
+"""MILO and its baselines on the MuJoCo tasks (chapters "Neural MILO on MuJoCo" and "Reproducing
+the paper"; script ``data_scripts/reproduce.py``).
+
+One run = (task, method, seed, preset): load the regenerated data, draw the expert pairs, fit (or
+load) the dynamics ensemble, then run the method. The simulator is used only to *report* returns;
+the reported score is the last iterate's.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from . import mujoco_data
+from .bc import BCConfig, behaviour_cloning
+from .envs import get_task, make, termination_fn
+from .milo import Milo, MiloConfig
+from .models import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, holdout_mse, load_ensemble, save_ensemble
+from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
+from .presets import get_preset
+from .valuedice import ValueDiceConfig, valuedice
+
+METHODS = ("milo", "milo_no_penalty", "bc_expert", "bc_offline_expert", "valuedice")
+# the paper's lambda_penalty table (the authors' code uses 2.5e-3 for Hopper)
+PAPER_LAMBDA = {"Hopper": 2.5e-4, "Walker2d": 1e-7, "HalfCheetah": 1e-4, "Ant": 1e-4, "Humanoid": 5e-4}
+# the paper's normalised MILO scores (Figures 2 and 3; what issue-level targets compare with)
+PAPER_MILO_SCORE = {"Hopper": 0.9, "Walker2d": 0.7, "HalfCheetah": 0.9}
+EVAL_SEED = 3_000_000
+
+
+@dataclass
+class ReproConfig:
+    """Sizes and hyperparameters of one MuJoCo run."""
+
+    offline: str = "main"
+    """Offline dataset: 'main' (Hopper: behaviour_25, others: behaviour_50, as Table 1), or a level."""
+    n_offline: int | None = None
+    """Offline transitions used (None: the whole file of the preset)."""
+    n_expert: int = 500
+    """Expert (s, a) pairs drawn with replacement from the pool (the authors' 500)."""
+    expert_trajectories: int = 0
+    """If > 0: use this many whole expert trajectories instead of n_expert pairs."""
+    ensemble_members: int = 4
+    ensemble_hidden: tuple = (1024, 1024)
+    ensemble_epochs: int = 300
+    ensemble_lr: float = 5e-5
+    iterations: int = 300
+    """MILO iterations (one NPG step each)."""
+    samples_per_iter: int = 40_000
+    """Model steps per iteration (the paper's 40 000)."""
+    lambda_penalty: float | None = None
+    """None: the paper's per-task value."""
+    normalize_w: bool = False
+    """The authors' unnormalised discriminator gap (its scale sets the cost's against the penalty)."""
+    cost_clip: str = "authors"
+    npg: NPGConfig = field(default_factory=lambda: NPGConfig(max_kl=0.01, cg_damping=1e-4, bc_coef=0.1))
+    pg: PGConfig = field(default_factory=PGConfig)
+    policy_hidden: tuple = (32, 32)
+    value_hidden: tuple = (128, 128)
+    bc_epochs: int = 200
+    """Epochs of the BC baselines on the expert pairs (offline + expert: the same number of steps)."""
+    valuedice: ValueDiceConfig = field(default_factory=ValueDiceConfig)
+    valuedice_hidden: tuple = (256, 256)
+    """ValueDICE's actor (the original's size; its policy class is the same Gaussian MLP)."""
+    eval_every: int = 10
+    eval_episodes: int = 10
+    """Real-simulator episodes per evaluation (reporting only)."""
+
+
+def config_for(task: str, preset: str | None = None) -> ReproConfig:
+    p = get_preset(preset)
+    spec = get_task(task)
+    base = ReproConfig(n_expert=100 if spec.name == "Humanoid" else 500)
+    if p == "smoke":
+        return replace(base, ensemble_hidden=(64, 64), ensemble_epochs=3, ensemble_lr=1e-3, iterations=3,
+                       samples_per_iter=4_000, bc_epochs=20, eval_every=3,
+                       valuedice=ValueDiceConfig(iterations=200))
+    if p == "cpu":   # one MILO run within about 45 minutes on 2 cores (see the chapter for the timing)
+        return replace(base, ensemble_hidden=(512, 512), ensemble_epochs=20, ensemble_lr=1e-3, iterations=150,
+                       samples_per_iter=20_000)
+    return base
+
+
+def main_offline(task: str) -> str:
+    return "behaviour_25" if get_task(task).name == "Hopper" else "behaviour_50"
+
+
+def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data", cache_dir=None,
+            device=None, need_model: bool = True) -> dict:
+    """Data (offline, expert pairs, expert pool) and the fitted ensemble for one seed."""
+    spec = get_task(task)
+    d = mujoco_data.load_task_data(spec.name, preset, data_dir)
+    level = main_offline(spec.name) if cfg.offline == "main" else cfg.offline
+    off = d[f"offline_{level}"]
+    n = len(off["s"]) if cfg.n_offline is None else min(cfg.n_offline, len(off["s"]))
+    offline = {k: torch.as_tensor(off[k][:n]) for k in ("s", "a", "s_next")}
+    pool = d["expert_pool"]
+    rng = np.random.default_rng([seed, 7])
+    if cfg.expert_trajectories > 0:
+        eps = mujoco_data.episodes(pool)
+        pick = rng.choice(len(eps), cfg.expert_trajectories, replace=False)
+        idx = np.concatenate([np.arange(eps[i].start, eps[i].stop) for i in sorted(pick)])
+        bc_idx = idx
+    else:   # two independent draws, as the authors: one for the cost and starts, one for BC
+        idx = rng.integers(0, len(pool["s"]), cfg.n_expert)
+        bc_idx = rng.integers(0, len(pool["s"]), cfg.n_expert)
+    expert = {"s": torch.as_tensor(pool["s"][idx]), "a": torch.as_tensor(pool["a"][idx]),
+              "s_next": torch.as_tensor(pool["s_next"][idx])}   # s' only for ValueDICE
+    expert_bc = {"s": torch.as_tensor(pool["s"][bc_idx]), "a": torch.as_tensor(pool["a"][bc_idx])}
+    ens, fit_info = None, None
+    key = json.dumps({"task": spec.name, "level": level, "n": n, "seed": seed, "preset": preset,
+                      "members": cfg.ensemble_members, "hidden": list(cfg.ensemble_hidden),
+                      "epochs": cfg.ensemble_epochs, "lr": cfg.ensemble_lr}, sort_keys=True)
+    path = None
+    if cache_dir is not None:
+        path = Path(cache_dir) / f"ensemble_{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
+    if not need_model:
+        pass
+    elif path is not None and path.exists():
+        ens = load_ensemble(path, device)
+        fit_info = json.loads(path.with_suffix(".fit.json").read_text())
+    else:
+        t0 = time.time()
+        ens = DynamicsEnsemble(spec.obs_dim, spec.act_dim, cfg.ensemble_members, cfg.ensemble_hidden,
+                               member_seeds=[1000 * seed + k for k in range(cfg.ensemble_members)])
+        if device is not None:
+            ens = ens.to(device)
+        rep = fit_ensemble(ens, offline["s"], offline["a"], offline["s_next"],
+                           EnsembleFitConfig(epochs=cfg.ensemble_epochs, lr=cfg.ensemble_lr, split_seed=seed))
+        fit_info = {"best_epoch": rep.best_epoch, "best_holdout_mse": rep.best_holdout_mse,
+                    "wall_s": time.time() - t0, "key": json.loads(key)}
+        if path is not None:
+            save_ensemble(ens, path)
+            from .utils import write_json_atomic
+            write_json_atomic(path.with_suffix(".fit.json"), fit_info)
+    return {"task": spec.name, "offline": offline, "offline_level": level, "expert": expert,
+            "expert_bc": expert_bc, "ensemble": ens, "fit": fit_info, "pool": pool,
+            "pool_return": float(np.mean(pool["meta"]["episode_returns"]))}
+
+
+def evaluate(task: str, policy: GaussianPolicy, n: int, seed: int = EVAL_SEED) -> dict:
+    """Mean-action returns of ``policy`` in the real simulator over n episodes (reporting only)."""
+    spec = get_task(task)
+    envs_ = [make(spec) for _ in range(n)]
+    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs_)])
+    ret, alive = np.zeros(n), np.ones(n, dtype=bool)
+    dev = next(policy.parameters()).device
+    while alive.any():
+        with torch.no_grad():
+            a = policy.mean(torch.as_tensor(obs, dtype=torch.float32, device=dev)).cpu().numpy()
+        for i in np.flatnonzero(alive):
+            o, r, term, trunc, _ = envs_[i].step(np.clip(a[i], envs_[i].action_space.low, envs_[i].action_space.high))
+            obs[i], ret[i] = o, ret[i] + r
+            alive[i] = not (term or trunc)
+    for e in envs_:
+        e.close()
+    return {"return_mean": float(ret.mean()), "return_std": float(ret.std()), "returns": ret.tolist()}
+
+
+def new_policy(task: str, cfg: ReproConfig, seed: int, hidden=None) -> GaussianPolicy:
+    spec = get_task(task)
+    return GaussianPolicy(spec.obs_dim, spec.act_dim, hidden or cfg.policy_hidden, log_std_init=-0.25,
+                          min_log_std=-2.0, generator=torch.Generator().manual_seed(seed))
+
+
+def run_valuedice(prep: dict, cfg: ReproConfig, seed: int) -> dict:
+    task = prep["task"]
+    pol = new_policy(task, cfg, seed, cfg.valuedice_hidden)
+    g = torch.Generator().manual_seed(seed)
+    # warm start as MILO's: one epoch of MSE BC on the offline data (the paper, Section 6.1)
+    behaviour_cloning(pol, prep["offline"]["s"], prep["offline"]["a"], BCConfig(loss="mse", epochs=1), g)
+    env = make(task)
+    low, high = float(env.action_space.low[0]), float(env.action_space.high[0])
+    env.close()
+    log = []
+    valuedice(pol, prep["expert"], prep["offline"], cfg.valuedice, g, low, high, log=log.append)
+    ev = evaluate(task, pol, cfg.eval_episodes)
+    return {"curve": [{"iteration": cfg.valuedice.iterations, "return_mean": ev["return_mean"],
+                       "return_std": ev["return_std"]}], "final": ev, "train_log": log, "policy": pol}
+
+
+def run_bc(prep: dict, cfg: ReproConfig, seed: int, data: str) -> dict:
+    s, a = prep["expert_bc"]["s"], prep["expert_bc"]["a"]
+    epochs = cfg.bc_epochs
+    if data == "offline_expert":
+        s, a = torch.cat([s, prep["offline"]["s"]]), torch.cat([a, prep["offline"]["a"]])
+        epochs = max(1, epochs * len(prep["expert_bc"]["s"]) // len(s))   # the same number of steps
+    pol = new_policy(prep["task"], cfg, seed)
+    losses = behaviour_cloning(pol, s, a, BCConfig(loss="nll", epochs=epochs), torch.Generator().manual_seed(seed))
+    ev = evaluate(prep["task"], pol, cfg.eval_episodes)
+    return {"curve": [{"iteration": 0, **{k: ev[k] for k in ("return_mean", "return_std")}}],
+            "final": ev, "bc_losses": losses[-1:], "policy": pol}
+
+
+def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir=None, progress: bool = False) -> dict:
+    task = prep["task"]
+    spec = get_task(task)
+    pol = new_policy(task, cfg, seed)
+    val = ValueFunction(spec.obs_dim, cfg.value_hidden, generator=torch.Generator().manual_seed(seed + 1))
+    lam = PAPER_LAMBDA[task] if cfg.lambda_penalty is None else cfg.lambda_penalty
+    t0 = time.time()
+
+    def evaluate_cb(policy, it):   # reporting only: the loop never reads it
+        if it % cfg.eval_every and it != cfg.iterations:
+            return {"return_mean": float("nan"), "return_std": float("nan"), "wall_s": time.time() - t0}
+        ev = evaluate(task, policy, cfg.eval_episodes)
+        return {"return_mean": ev["return_mean"], "return_std": ev["return_std"], "wall_s": time.time() - t0}
+
+    mcfg = MiloConfig(iterations=cfg.iterations, rollouts_per_iter=max(1, cfg.samples_per_iter // spec.horizon),
+                      horizon=spec.horizon, lambda_penalty=lam, use_penalty=use_penalty, seed=seed,
+                      normalize_w=cfg.normalize_w, cost_clip=cfg.cost_clip, npg=cfg.npg, pg=cfg.pg,
+                      progress=progress, checkpoint_every=5)
+    m = Milo(prep["ensemble"], prep["offline"], prep["expert"], pol, val, mcfg, terminated_fn=termination_fn(task),
+             eval_fn=evaluate_cb, out_dir=out_dir, max_state_norm=1e3, bc_expert=prep["expert_bc"])
+    hist = m.run()
+    ev = evaluate(task, pol, cfg.eval_episodes)   # the last iterate, never the best one
+    return {"curve": hist, "final": ev, "policy": pol}
+
+
+def score(ret: float, expert: float, random: float) -> dict:
+    """The paper's normalised score R / R_expert, and (R - R_random) / (R_expert - R_random)."""
+    return {"normalized": ret / expert, "normalized_random": (ret - random) / (expert - random)}
+
+
+def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="data", scratch=None,
+        cfg: ReproConfig | None = None, progress: bool = False, device=None) -> dict:
+    """One (task, method, seed): the result dict that ``reproduce.py`` writes (without provenance)."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
+    preset = get_preset(preset)
+    spec = get_task(task)
+    cfg = cfg or config_for(spec.name, preset)
+    t0 = time.time()
+    prep = prepare(spec.name, cfg, seed, preset, data_dir, cache_dir=scratch, device=device,
+                   need_model=method.startswith("milo"))
+    if method.startswith("bc_"):
+        res = run_bc(prep, cfg, seed, method[3:])
+    elif method == "valuedice":
+        res = run_valuedice(prep, cfg, seed)
+    else:
+        out = None if scratch is None else Path(scratch) / f"{method}_seed{seed}"
+        res = run_milo(prep, cfg, seed, method == "milo", out_dir=out, progress=progress)
+    from .data_policies import load_policies
+    pols = load_policies(spec.name, data_dir)["policies"]
+    r_exp, r_rand = pols["expert"]["return_mean"], pols["random"]["return_mean"]
+    final = res["final"]
+    return {"task": spec.name, "method": method, "seed": seed, "preset": preset, "config": asdict(cfg),
+            "offline": prep["offline_level"], "n_offline": len(prep["offline"]["s"]),
+            "n_expert_pairs": len(prep["expert"]["s"]), "ensemble_fit": prep["fit"],
+            "curve": res["curve"], "final": {**final, **score(final["return_mean"], r_exp, r_rand)},
+            "expert_return": r_exp, "random_return": r_rand, "wall_s": time.time() - t0}

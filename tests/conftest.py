@@ -17,3 +17,46 @@ def random_mdp(rng, S=3, A=2, H=3, sparse=False) -> TabularMDP:
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+def make_fake_task_data(root, task="Hopper", offline_size=300, expert_episodes=3):
+    """data/<task>/ from a fake training run of random snapshots: policies.json, then smoke data.
+
+    Runs the real scripts (select_policies.py, make_datasets.py) on it; returns the data dir."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    import torch
+
+    from milo_lite.data_policies import SquashedGaussianMLP
+    from milo_lite.envs import get_task
+
+    spec = get_task(task)
+    repo = Path(__file__).resolve().parents[1]
+    run = Path(root) / "run"
+    (run / "snapshots").mkdir(parents=True)
+    rows = []
+    for k, step in enumerate((1000, 2000, 3000, 4000)):
+        torch.manual_seed(k)
+        net = SquashedGaussianMLP(spec.obs_dim, spec.act_dim, (16, 16))
+        with torch.no_grad():   # later snapshots push forward harder: returns differ
+            net.head.bias[: spec.act_dim] += 0.3 * k
+        net.save_npz(run / "snapshots" / f"step{step}.npz")
+        rows.append({"step": step, "wall_s": float(step), "return_mean": float(k), "return_std": 0.0})
+    (run / "log.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    data = Path(root) / "data"
+    py = sys.executable
+    subprocess.run([py, "data_scripts/select_policies.py", "--task", spec.name, "--run", str(run),
+                    "--data-dir", str(data), "--episodes", "4", "--screen-episodes", "2"],
+                   cwd=repo, check=True, capture_output=True)
+    subprocess.run([py, "data_scripts/make_datasets.py", "--task", spec.name, "--preset", "smoke",
+                    "--data-dir", str(data), "--offline-size", str(offline_size), "--expert-episodes",
+                    str(expert_episodes), "--no-progress"], cwd=repo, check=True, capture_output=True)
+    return data
+
+
+@pytest.fixture(scope="session")
+def fake_hopper_data(tmp_path_factory):
+    return make_fake_task_data(tmp_path_factory.mktemp("fake_hopper"))

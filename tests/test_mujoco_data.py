@@ -180,22 +180,9 @@ def test_minari_round_trip_preserves_every_array(saved, tmp_path, monkeypatch):
 
 def test_scripts_select_and_make_datasets_deterministic(tmp_path):
     """select_policies on a fake training run of random snapshots, then make_datasets twice."""
-    run = tmp_path / "run"
-    (run / "snapshots").mkdir(parents=True)
-    rows = []
-    for k, step in enumerate((1000, 2000, 3000, 4000)):
-        torch.manual_seed(k)
-        net = SquashedGaussianMLP(12, 3, (16, 16))
-        with torch.no_grad():   # later snapshots push forward harder: returns differ
-            net.head.bias[:3] += 0.3 * k
-        net.save_npz(run / "snapshots" / f"step{step}.npz")
-        rows.append({"step": step, "wall_s": float(step), "return_mean": float(k), "return_std": 0.0})
-    (run / "log.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
-    data = tmp_path / "data"
+    from conftest import make_fake_task_data
+    data = make_fake_task_data(tmp_path)
     py = sys.executable
-    subprocess.run([py, "data_scripts/select_policies.py", "--task", "Hopper", "--run", str(run),
-                    "--data-dir", str(data), "--episodes", "4", "--screen-episodes", "2"],
-                   cwd=ROOT, check=True, capture_output=True)
     meta = load_policies("Hopper", data)
     for name in ("expert", "behaviour_50", "behaviour_25", "random"):
         e = meta["policies"][name]

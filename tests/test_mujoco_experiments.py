@@ -1,0 +1,96 @@
+"""MILO and the baselines on MuJoCo at a tiny budget: evaluation against a plain simulator loop,
+bit-identical reruns of reproduce.py, the summary's statistics, ValueDICE's mixture term."""
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("milo_lite.envs", exc_type=ImportError)
+from milo_lite import envs  # noqa: E402
+from milo_lite import mujoco_experiments as mx  # noqa: E402
+from milo_lite.valuedice import log_mixture_mean_exp  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_evaluate_matches_a_plain_simulator_loop():
+    cfg = mx.config_for("Hopper", "smoke")
+    pol = mx.new_policy("Hopper", cfg, seed=3)
+    with torch.no_grad():
+        pol.net[-1].bias.fill_(0.4)   # a policy that does something
+    got = mx.evaluate("Hopper", pol, 3, seed=11)
+    env = envs.make("Hopper")
+    for i in range(3):
+        o, _ = env.reset(seed=11 + i)
+        ret, done = 0.0, False
+        while not done:
+            with torch.no_grad():
+                a = pol.mean(torch.as_tensor(o, dtype=torch.float32)[None])[0].numpy()
+            o, r, term, trunc, _ = env.step(np.clip(a, -1, 1))
+            ret, done = ret + r, term or trunc
+        assert got["returns"][i] == pytest.approx(ret, rel=1e-12)
+
+
+def test_log_mixture_mean_exp():
+    g = torch.Generator().manual_seed(0)
+    d1, d2 = 5 * torch.randn(40, generator=g, dtype=torch.float64), 5 * torch.randn(60, generator=g, dtype=torch.float64)
+    for alpha in (0.0, 0.1, 0.7):
+        direct = math.log((1 - alpha) * d1.exp().mean() + alpha * d2.exp().mean())
+        assert float(log_mixture_mean_exp(d1, d2, alpha)) == pytest.approx(direct, rel=1e-12)
+    big = torch.full((5,), 1000.0, dtype=torch.float64)    # no overflow
+    assert float(log_mixture_mean_exp(big, big, 0.5)) == pytest.approx(1000.0)
+    with pytest.raises(ValueError, match="alpha"):
+        log_mixture_mean_exp(d1, d2, 1.0)
+
+
+def strip_wall(x):
+    if isinstance(x, dict):
+        return {k: strip_wall(v) for k, v in x.items() if "wall" not in k}
+    if isinstance(x, list):
+        return [strip_wall(v) for v in x]
+    return x
+
+
+@pytest.mark.parametrize("method", mx.METHODS)
+def test_reproduce_run_is_bit_identical_on_rerun(method, fake_hopper_data, tmp_path):
+    res = tmp_path / "results"
+    cmd = [sys.executable, "data_scripts/reproduce.py", "run", "--task", "Hopper", "--method", method,
+           "--seed", "1", "--preset", "smoke", "--results", str(res), "--data-dir", str(fake_hopper_data),
+           "--no-progress", "--threads", "1"]
+    out = res / "Hopper" / "smoke" / f"{method}_seed1.json"
+    runs = []
+    for _ in range(2):
+        shutil.rmtree(res, ignore_errors=True)       # no checkpoint or cached ensemble to lean on
+        subprocess.run(cmd, cwd=ROOT, check=True, capture_output=True)
+        runs.append(json.loads(out.read_text()))
+    assert strip_wall(runs[0]) == strip_wall(runs[1])
+    r = runs[0]
+    assert r["command"].startswith("python data_scripts/reproduce.py run") and r["versions"]["mujoco"]
+    f = r["final"]
+    assert len(f["returns"]) == 10 and f["return_mean"] == pytest.approx(np.mean(f["returns"]))
+    assert f["normalized"] == pytest.approx(f["return_mean"] / r["expert_return"])
+    if method.startswith("milo"):
+        assert len(r["curve"]) == r["config"]["iterations"]
+        assert {"mmd", "mean_penalty", "return_mean", "wall_s"} <= set(r["curve"][-1])
+
+
+def test_summary_statistics(fake_hopper_data, tmp_path):
+    res = tmp_path / "results"
+    for seed in (0, 1):
+        subprocess.run([sys.executable, "data_scripts/reproduce.py", "run", "--task", "Hopper", "--method",
+                        "bc_expert", "--seed", str(seed), "--preset", "smoke", "--results", str(res),
+                        "--data-dir", str(fake_hopper_data), "--no-progress", "--threads", "1"],
+                       cwd=ROOT, check=True, capture_output=True)
+    subprocess.run([sys.executable, "data_scripts/reproduce.py", "summary", "--task", "Hopper", "--preset", "smoke",
+                    "--results", str(res)], cwd=ROOT, check=True, capture_output=True)
+    folder = res / "Hopper" / "smoke"
+    s = json.loads((folder / "summary.json").read_text())["methods"]["bc_expert"]
+    sc = [json.loads((folder / f"bc_expert_seed{k}.json").read_text())["final"]["normalized"] for k in (0, 1)]
+    assert s["seeds"] == [0, 1]
+    assert s["normalized_mean"] == pytest.approx(np.mean(sc)) and s["normalized_std"] == pytest.approx(np.std(sc))

@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 export MILO_PRESET ?= smoke
 export PYDEVD_DISABLE_FILE_VALIDATION = 1
 
-.PHONY: install book test unit notebooks book-check render-check tabular-results kernel-results clean
+.PHONY: install book test unit notebooks book-check render-check tabular-results kernel-results datasets clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -63,6 +63,11 @@ tabular-results: install
 # The committed kernel-chapter results (about an hour on 2 cores): make kernel-results MILO_PRESET=cpu
 kernel-results: install
 	$(PY) data_scripts/kernel_experiments.py --preset $(MILO_PRESET) --out results/kernel/$(MILO_PRESET).json
+
+# The MuJoCo expert pools and offline datasets of every task, from the committed policies:
+# make datasets MILO_PRESET=cpu   (1M transitions per dataset; smoke: 10 000)
+datasets: install
+	$(PY) data_scripts/make_datasets.py --task all --preset $(MILO_PRESET)
 
 clean:
 	rm -rf _build

@@ -3,7 +3,8 @@
     python data_scripts/select_policies.py --task Hopper            # run: runs/experts/Hopper_seed0
 
 - expert: of the three snapshots with the best training-time evaluation, the one with the best
-  mean-action return over 50 episodes (acting by its mean action, as the expert pool does);
+  mean-action return over 50 episodes (acting by its mean action, as the expert pool does), then
+  reported on 50 other episodes;
 - behaviour_50 / behaviour_25: the snapshots whose sampled-action return (10 episodes) is nearest
   50% / 25% of the expert's; then evaluated over 50 episodes, sampling actions, as they make data;
 - random: uniform actions.
@@ -30,7 +31,8 @@ from milo_lite.mujoco_data import collect  # noqa: E402
 from milo_lite.utils import command_line, versions, write_json_atomic  # noqa: E402
 
 EVAL_SEED = 1_000_000       # evaluation episodes never share reset seeds with the datasets
-SCREEN_SEED = 2_000_000
+SCREEN_SEED = 2_000_000     # choosing uses other episodes than reporting (no winner's curse)
+SELECT_SEED = 4_000_000
 
 
 def returns(task, pol: DataPolicy, n: int, seed: int) -> np.ndarray:
@@ -63,9 +65,10 @@ def main(argv=None) -> Path:
 
     # expert
     top = sorted(log, key=lambda r: -r["return_mean"])[:3]
-    evals = {r["step"]: returns(spec.name, policy(r["step"], "mean", "expert"), a.episodes, EVAL_SEED) for r in top}
-    s_exp = max(evals, key=lambda s: evals[s].mean())
-    r_exp = float(evals[s_exp].mean())
+    picks = {r["step"]: returns(spec.name, policy(r["step"], "mean", "expert"), a.episodes, SELECT_SEED) for r in top}
+    s_exp = max(picks, key=lambda s: picks[s].mean())
+    exp_rets = returns(spec.name, policy(s_exp, "mean", "expert"), a.episodes, EVAL_SEED)
+    r_exp = float(exp_rets.mean())
     # behaviour: screen every snapshot with sampled actions
     screen = {r["step"]: float(returns(spec.name, policy(r["step"], "sample", "screen"), a.screen_episodes,
                                        SCREEN_SEED).mean()) for r in log}
@@ -80,7 +83,7 @@ def main(argv=None) -> Path:
     wall_at = {r["step"]: r["wall_s"] for r in log}
     entries = {}
     for name, (step, mode) in chosen.items():
-        rets = evals[step] if name == "expert" else returns(spec.name, policy(step, mode, name), a.episodes, EVAL_SEED)
+        rets = exp_rets if name == "expert" else returns(spec.name, policy(step, mode, name), a.episodes, EVAL_SEED)
         e = {"act": mode, "return_mean": float(rets.mean()), "return_std": float(rets.std()),
              "episodes": len(rets), "eval_seed": EVAL_SEED, "returns": rets.tolist(),
              "fraction_of_expert": float(rets.mean() / r_exp)}

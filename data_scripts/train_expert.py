@@ -9,7 +9,7 @@ The MILO algorithm itself never sees these details: it only gets the data the po
 Writes under --out (default runs/experts/<task>_seed<K>/, not committed):
   snapshots/step<N>.npz   actor weights every --snapshot-every steps (behaviour-policy candidates)
   log.jsonl               one line per evaluation (step, wall, return mean/std over eval episodes)
-  checkpoint.pt, buffer.npz, rng.json   resume state, written at an episode boundary
+  checkpoint.pt, buffer.npz   resume state (RNG states included), written at an episode boundary
 A killed run restarts from its checkpoint with the same command; the result is the same as an
 uninterrupted run (episodes restart at a checkpoint, and the checkpoint sits at an episode end).
 """
@@ -92,19 +92,6 @@ class TwinQ(nn.Module):
         return x.squeeze(-1)  # (2, B)
 
 
-class NormalizedActor(nn.Module):
-    """The actor on normalised, clipped inputs; exported as a plain SquashedGaussianMLP."""
-
-    def __init__(self, net: SquashedGaussianMLP):
-        super().__init__()
-        self.net = net
-        self.register_buffer("mean", torch.zeros(net.obs_dim))
-        self.register_buffer("std", torch.ones(net.obs_dim))
-
-    def norm(self, s):
-        return ((s - self.mean) / self.std).clamp(-10, 10)
-
-
 class Buffer:
     def __init__(self, n: int, obs_dim: int, act_dim: int):
         self.s = np.zeros((n, obs_dim), np.float32)
@@ -129,24 +116,14 @@ class Buffer:
         np.savez(tmp, s=self.s[:n], a=self.a[:n], r=self.r[:n], s2=self.s2[:n], d=self.d[:n])
         tmp.replace(path)
 
-    def load(self, path: Path):
+    def load(self, path: Path, n: int):
+        """The first n rows (the buffer only grows: a file written after the checkpoint has extra rows)."""
         with np.load(path, allow_pickle=False) as z:
-            n = len(z["r"])
-            self.s[:n], self.a[:n], self.r[:n], self.s2[:n], self.d[:n] = z["s"], z["a"], z["r"], z["s2"], z["d"]
+            if len(z["r"]) < n:
+                raise ValueError(f"{path} has {len(z['r'])} rows, the checkpoint needs {n}: delete the run folder")
+            self.s[:n], self.a[:n], self.r[:n] = z["s"][:n], z["a"][:n], z["r"][:n]
+            self.s2[:n], self.d[:n] = z["s2"][:n], z["d"][:n]
         self.size = n
-
-
-def export_actor(actor: NormalizedActor) -> SquashedGaussianMLP:
-    """Fold the input normalisation into the first layer (clipping aside, identical outputs)."""
-    net = actor.net
-    out = SquashedGaussianMLP(net.obs_dim, net.act_dim, net.hidden, net.act_scale)
-    out.load_state_dict(net.state_dict())
-    with torch.no_grad():
-        first = out.body[0]
-        w = net.body[0].weight / actor.std          # W (s - m)/sd = (W/sd) s - (W/sd) m
-        first.weight.copy_(w)
-        first.bias.copy_(net.body[0].bias - w @ actor.mean)
-    return out
 
 
 def evaluate(task: str, actor: SquashedGaussianMLP, n: int, seed: int) -> np.ndarray:
@@ -177,13 +154,20 @@ def main(args: Args) -> Path:
     scale = float(env.action_space.high[0])
     od, ad = spec.obs_dim, spec.act_dim
 
-    actor = NormalizedActor(SquashedGaussianMLP(od, ad, (args.hidden, args.hidden), act_scale=scale))
+    if args.start_steps < 2 or args.start_steps > args.total_steps:
+        raise ValueError(f"--start-steps must lie in [2, total_steps], got {args.start_steps}")
+    for name in ("eval_every", "checkpoint_every", "updates_every"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    # the input normaliser is fitted after the random phase and clipped at +-10 (part of the policy)
+    actor = SquashedGaussianMLP(od, ad, (args.hidden, args.hidden), act_scale=scale)
+    actor.obs_clip.fill_(10.0)
     q = TwinQ(od, ad, args.hidden, gen)
     q_targ = TwinQ(od, ad, args.hidden, gen)
     q_targ.load_state_dict(q.state_dict())
     log_alpha = torch.zeros((), requires_grad=True)
     target_entropy = -float(ad)
-    opt_pi = torch.optim.Adam(actor.net.parameters(), lr=args.lr)
+    opt_pi = torch.optim.Adam([p for n, p in actor.named_parameters()], lr=args.lr)
     opt_q = torch.optim.Adam(q.parameters(), lr=args.lr)
     opt_a = torch.optim.Adam([log_alpha], lr=args.lr)
     buf = Buffer(max(args.total_steps, 1), od, ad)
@@ -196,16 +180,20 @@ def main(args: Args) -> Path:
         if {k: v for k, v in st["args"].items() if k not in free} != \
                 {k: v for k, v in dataclasses.asdict(args).items() if k not in free}:
             raise ValueError(f"{ckpt}: written with different arguments {st['args']}; use another --out")
-        actor.load_state_dict(st["actor"]), q.load_state_dict(st["q"]), q_targ.load_state_dict(st["q_targ"])
+        sd = st["actor"]
+        if "mean" in sd:   # checkpoints of the first version kept the normaliser in a wrapper
+            sd = {k[4:]: v for k, v in sd.items() if k.startswith("net.")} | {
+                "obs_mean": sd["mean"], "obs_std": sd["std"], "obs_clip": torch.tensor(10.0)}
+        actor.load_state_dict(sd), q.load_state_dict(st["q"]), q_targ.load_state_dict(st["q_targ"])
         with torch.no_grad():
             log_alpha.copy_(st["log_alpha"])
         opt_pi.load_state_dict(st["opt_pi"]), opt_q.load_state_dict(st["opt_q"]), opt_a.load_state_dict(st["opt_a"])
         gen.set_state(st["gen"])
         step, episodes, wall_before = int(st["step"]), int(st["episodes"]), float(st["wall"])
-        rng.bit_generator.state = json.loads((out / "rng.json").read_text())
-        buf.load(out / "buffer.npz")
-        if buf.size != step:
-            raise ValueError(f"{out}: buffer has {buf.size} rows but the checkpoint is at step {step}")
+        if step > args.total_steps:
+            raise ValueError(f"{ckpt} is at step {step}, beyond --total-steps {args.total_steps}")
+        rng.bit_generator.state = json.loads(st["rng"] if "rng" in st else (out / "rng.json").read_text())
+        buf.load(out / "buffer.npz", step)
         # drop log rows written after the checkpoint: the resumed run writes them again
         rows = [ln for ln in (out / "log.jsonl").read_text().splitlines() if ln.strip()] \
             if (out / "log.jsonl").exists() else []
@@ -216,15 +204,15 @@ def main(args: Args) -> Path:
         s, a, r, s2, d = buf.sample(rng, args.batch_size)
         alpha = log_alpha.exp().detach()
         with torch.no_grad():
-            a2, logp2 = actor.net.sample(actor.norm(s2), gen)
-            q2 = q_targ(actor.norm(s2), a2 / scale).min(0).values - alpha * logp2
+            a2, logp2 = actor.sample(s2, gen)
+            q2 = q_targ(actor.normalize(s2), a2 / scale).min(0).values - alpha * logp2
             y = r + args.gamma * (1 - d) * q2
-        loss_q = (q(actor.norm(s), a / scale) - y).pow(2).mean(1).sum()
+        loss_q = (q(actor.normalize(s), a / scale) - y).pow(2).mean(1).sum()
         opt_q.zero_grad(), loss_q.backward(), opt_q.step()
         for p in q.parameters():
             p.requires_grad_(False)
-        a_new, logp = actor.net.sample(actor.norm(s), gen)
-        loss_pi = (alpha * logp - q(actor.norm(s), a_new / scale).min(0).values).mean()
+        a_new, logp = actor.sample(s, gen)
+        loss_pi = (alpha * logp - q(actor.normalize(s), a_new / scale).min(0).values).mean()
         opt_pi.zero_grad(), loss_pi.backward(), opt_pi.step()
         for p in q.parameters():
             p.requires_grad_(True)
@@ -247,7 +235,7 @@ def main(args: Args) -> Path:
             a = rng.uniform(-scale, scale, ad).astype(np.float32)
         else:
             with torch.no_grad():
-                a = actor.net.sample(actor.norm(torch.as_tensor(o, dtype=torch.float32)[None]), gen)[0][0].numpy()
+                a = actor.sample(torch.as_tensor(o, dtype=torch.float32)[None], gen)[0][0].numpy()
         o2, r, term, trunc, _ = env.step(a)
         buf.add(o, a, r, o2, float(term))
         o, ep_ret, ep_len = o2, ep_ret + r, ep_len + 1
@@ -256,12 +244,12 @@ def main(args: Args) -> Path:
             bar.update(1)
         if step == args.start_steps:  # freeze the input normaliser on the random-phase data
             s = torch.from_numpy(buf.s[:step])
-            actor.mean.copy_(s.mean(0)), actor.std.copy_(s.std(0).clamp_min(1e-3))
+            actor.obs_mean.copy_(s.mean(0)), actor.obs_std.copy_(s.std(0).clamp_min(1e-3))
         if step >= args.start_steps and step % args.updates_every == 0:
             for _ in range(args.updates_every):
                 update()
         if step % args.eval_every == 0:
-            pol = export_actor(actor)
+            pol = actor
             rets = evaluate(spec.name, pol, args.eval_episodes, seed=10_000_000 + step)
             wall = wall_before + time.time() - t0
             pol.save_npz(out / "snapshots" / f"step{step}.npz", task=spec.name, step=step, seed=args.seed)
@@ -276,9 +264,8 @@ def main(args: Args) -> Path:
             episodes += 1
             over = args.max_minutes > 0 and time.time() - t0 > 60 * args.max_minutes
             if ckpt_due or over or step >= args.total_steps:
-                buf.save(out / "buffer.npz")
-                (out / "rng.json").write_text(json.dumps(rng.bit_generator.state))
-                atomic_torch_save({"actor": actor.state_dict(), "q": q.state_dict(), "q_targ": q_targ.state_dict(),
+                buf.save(out / "buffer.npz")   # first: a kill before the checkpoint leaves extra rows only
+                atomic_torch_save({"rng": json.dumps(rng.bit_generator.state), "actor": actor.state_dict(), "q": q.state_dict(), "q_targ": q_targ.state_dict(),
                                    "log_alpha": log_alpha.detach(), "opt_pi": opt_pi.state_dict(),
                                    "opt_q": opt_q.state_dict(), "opt_a": opt_a.state_dict(),
                                    "gen": gen.get_state(), "step": step, "episodes": episodes,
@@ -293,8 +280,7 @@ def main(args: Args) -> Path:
             ep_ret, ep_len = 0.0, 0
     if bar is not None:
         bar.close()
-    pol = export_actor(actor)
-    pol.save_npz(out / "final.npz", task=spec.name, step=step, seed=args.seed)
+    actor.save_npz(out / "final.npz", task=spec.name, step=step, seed=args.seed)
     write_json_atomic(out / "run.json", {"task": spec.name, "args": dataclasses.asdict(args), "step": step,
                                          "wall_s": wall_before + time.time() - t0, "command": command_line(),
                                          "versions": versions(), "algorithm": "SAC"})

@@ -20,7 +20,10 @@ ACT_MODES = ("mean", "sample", "uniform")
 
 
 class SquashedGaussianMLP(nn.Module):
-    """a = scale * tanh(u), u ~ N(mu(s), sigma(s)^2); SAC's actor."""
+    """a = scale * tanh(u), u ~ N(mu(z), sigma(z)^2), z = clip((s - m) / sd, -c, c); SAC's actor.
+
+    The input normaliser (m, sd, c) is part of the policy and of its file, so a stored policy
+    is exactly the one that was trained."""
 
     def __init__(self, obs_dim: int, act_dim: int, hidden=(256, 256), act_scale: float = 1.0):
         super().__init__()
@@ -32,9 +35,16 @@ class SquashedGaussianMLP(nn.Module):
         self.head = nn.Linear(d, 2 * act_dim)
         self.obs_dim, self.act_dim, self.hidden = obs_dim, act_dim, tuple(hidden)
         self.act_scale = float(act_scale)
+        self.register_buffer("obs_mean", torch.zeros(obs_dim))
+        self.register_buffer("obs_std", torch.ones(obs_dim))
+        self.register_buffer("obs_clip", torch.tensor(float("inf")))
+
+    def normalize(self, s: torch.Tensor) -> torch.Tensor:
+        c = float(self.obs_clip)
+        return ((s - self.obs_mean) / self.obs_std).clamp(-c, c)
 
     def dist(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        mu, log_std = self.head(self.body(s)).chunk(2, dim=-1)
+        mu, log_std = self.head(self.body(self.normalize(s))).chunk(2, dim=-1)
         return mu, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
     def sample(self, s: torch.Tensor, generator: torch.Generator | None = None
@@ -42,7 +52,8 @@ class SquashedGaussianMLP(nn.Module):
         """(action, log-probability of the action), reparameterised."""
         mu, log_std = self.dist(s)
         std = log_std.exp()
-        eps = torch.randn(mu.shape, generator=generator, device=mu.device, dtype=mu.dtype)
+        # drawn on the (CPU) generator and moved: one seeded generator serves CPU and CUDA
+        eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype).to(mu.device)
         u = mu + std * eps
         t = torch.tanh(u)
         # log N(u) minus the log-Jacobian of a = scale * tanh(u), in a stable form
@@ -77,9 +88,14 @@ class SquashedGaussianMLP(nn.Module):
                 shape = [int(x) for x in z["shape"]]
                 scale = float(z["act_scale"])
                 state = {k[2:]: torch.from_numpy(z[k]) for k in z.files if k.startswith("w/")}
-        except (KeyError, ValueError, OSError) as e:
-            raise ValueError(f"policy file {path} is not a valid policy npz: {e}") from None
+        except Exception as e:  # KeyError, ValueError, OSError, zipfile.BadZipFile
+            raise ValueError(f"policy file {path} is not a valid policy npz: {type(e).__name__}: {e}") from None
+        if len(shape) < 2:
+            raise ValueError(f"policy file {path}: field 'shape' is {shape}, expected [obs_dim, act_dim, hidden...]")
         pol = cls(shape[0], shape[1], tuple(shape[2:]), act_scale=scale)
+        for k, v in pol.state_dict().items():   # files without a normaliser: identity
+            if k.startswith("obs_"):
+                state.setdefault(k, v)
         try:
             pol.load_state_dict(state)
         except RuntimeError as e:
@@ -110,10 +126,17 @@ def load_policies(task: str, data_dir="data") -> dict:
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: train and select the policies first "
                                 f"(data_scripts/train_expert.py, data_scripts/select_policies.py)")
-    meta = json.loads(path.read_text())
+    try:
+        meta = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path} is not valid JSON: {e}") from None
     for name in ("expert", "behaviour_50", "behaviour_25", "random"):
-        if name not in meta.get("policies", {}):
+        entry = meta.get("policies", {}).get(name)
+        if entry is None:
             raise ValueError(f"{path}: policy {name!r} is missing (has {sorted(meta.get('policies', {}))})")
+        for f in ("act", "return_mean") + (() if entry.get("act") == "uniform" else ("file",)):
+            if f not in entry:
+                raise ValueError(f"{path}: policy {name!r} has no field {f!r}")
     return meta
 
 

@@ -6,8 +6,10 @@ the last row of a file always ends one (a cut episode is marked truncated), so t
 splits into whole episodes and, inside an episode, ``s_next[i] == s[i+1]``.
 
 Every episode is a pure function of (task, policy, seed, episode index): its reset seed and
-its action noise come from ``SeedSequence([seed, index])``, so the data does not depend on how
-many simulators run side by side.
+its action noise come from ``SeedSequence([seed, index])``, and the policy acts on one row at a
+time, so the data does not depend on how many simulators run side by side. The bytes are those
+of this machine: another CPU or library build may round differently (the sidecars record the
+versions).
 """
 from __future__ import annotations
 
@@ -40,18 +42,20 @@ def _episode_seeds(seed: int, index: int) -> tuple[int, np.random.Generator]:
 
 
 def _actions(policy: DataPolicy, obs: np.ndarray, rngs: list[np.random.Generator]) -> np.ndarray:
-    k, d = len(obs), policy.act_dim
+    """One action per row. The network runs on one row at a time: a batched matmul may round a
+    row differently at another batch size, and MuJoCo's chaos turns 1e-6 into different data."""
+    d = policy.act_dim
     if policy.act_mode == "uniform":
         u = np.stack([g.random(d) for g in rngs])
         return (policy.act_low + (policy.act_high - policy.act_low) * u).astype(np.float32)
+    out = np.empty((len(obs), d), dtype=np.float32)
     with torch.no_grad():
-        s = torch.as_tensor(obs, dtype=torch.float32)
-        mu, log_std = policy.net.dist(s)
-        if policy.act_mode == "sample":
-            eps = torch.as_tensor(np.stack([g.standard_normal(d) for g in rngs]), dtype=torch.float32)
-            mu = mu + log_std.exp() * eps
-        a = policy.net.act_scale * torch.tanh(mu)
-    return a.numpy().astype(np.float32)
+        for i, g in enumerate(rngs):
+            mu, log_std = policy.net.dist(torch.as_tensor(obs[i:i + 1], dtype=torch.float32))
+            if policy.act_mode == "sample":
+                mu = mu + log_std.exp() * torch.as_tensor(g.standard_normal(d), dtype=torch.float32)
+            out[i] = (policy.net.act_scale * torch.tanh(mu))[0].numpy()
+    return out
 
 
 def collect(task: str, policy: DataPolicy, seed: int, *, n_transitions: int | None = None,
@@ -62,8 +66,11 @@ def collect(task: str, policy: DataPolicy, seed: int, *, n_transitions: int | No
     whole episodes kept (a final episode cut at ``n_transitions`` is not among them)."""
     if (n_transitions is None) == (n_episodes is None):
         raise ValueError("give exactly one of n_transitions and n_episodes")
-    if (n_transitions or n_episodes) <= 0:
-        raise ValueError(f"n_transitions/n_episodes must be positive, got {n_transitions or n_episodes}")
+    size = n_transitions if n_transitions is not None else n_episodes
+    if size <= 0:
+        raise ValueError(f"{'n_transitions' if n_transitions is not None else 'n_episodes'} must be positive, got {size}")
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n_envs}")
     spec = get_task(task)
     envs = [make(spec) for _ in range(n_envs)]
     done_eps: dict[int, dict] = {}
@@ -174,6 +181,8 @@ def load(path, task: str, check_digest: bool = True) -> dict:
         if f not in data:
             raise DatasetError(f"{npz}: field {f!r} is missing (has {sorted(data)})")
         x = data[f]
+        if x.ndim == 0:
+            raise DatasetError(f"{npz}: field {f!r} is a scalar, expected an array of rows")
         want = np.float32 if f in FLOAT_FIELDS else np.bool_
         if x.dtype != want:
             raise DatasetError(f"{npz}: field {f!r} has dtype {x.dtype}, expected {np.dtype(want)}")
@@ -196,7 +205,10 @@ def load(path, task: str, check_digest: bool = True) -> dict:
         row = int(np.flatnonzero(inside & (data["s_next"][:-1] != data["s"][1:]).any(1))[0])
         raise DatasetError(f"{npz}: s_next[{row}] != s[{row + 1}] inside an episode (rows reordered or damaged)")
     side = npz.with_suffix(".json")
-    meta = json.loads(side.read_text()) if side.exists() else {}
+    try:
+        meta = json.loads(side.read_text()) if side.exists() else {}
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"{side}: sidecar is not valid JSON ({e})") from None
     if meta.get("task", spec.name) != spec.name:
         raise DatasetError(f"{side}: task is {meta['task']!r}, expected {spec.name!r}")
     if check_digest and "sha256" in meta:
@@ -255,14 +267,18 @@ def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, off
         entry = meta_pol["policies"][pname]
         file_seed = seed * 10 + STREAM[fname]
         pol_sha = _file_sha256(data_dir / spec.name / entry["file"]) if "file" in entry else None
-        key = {"task": spec.name, "policy": pname, "policy_sha256": pol_sha, "file_seed": file_seed, **size}
+        key = {"task": spec.name, "policy": pname, "act": entry["act"], "policy_sha256": pol_sha,
+               "file_seed": file_seed, **size}
         side = out / f"{fname}.json"
         if reuse and side.exists() and (out / f"{fname}.npz").exists():
-            old = json.loads(side.read_text())
-            if all(old.get(k) == v for k, v in key.items()):
-                load(out / fname, spec.name)   # validated, or an error naming the problem
-                written[fname] = out / f"{fname}.npz"
-                continue
+            try:
+                old = json.loads(side.read_text())
+                if all(old.get(k) == v for k, v in key.items()):
+                    load(out / fname, spec.name)
+                    written[fname] = out / f"{fname}.npz"
+                    continue
+            except (DatasetError, json.JSONDecodeError) as e:   # damaged: make it again
+                warnings.warn(f"regenerating {out / fname}: {e}")
         t0 = time.time()
         data = collect(spec.name, load_policy(spec.name, pname, data_dir), file_seed, progress=progress, **size)
         rets = data["episode_returns"]

@@ -113,9 +113,11 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
               "s_next": torch.as_tensor(pool["s_next"][idx])}   # s' only for ValueDICE
     expert_bc = {"s": torch.as_tensor(pool["s"][bc_idx]), "a": torch.as_tensor(pool["a"][bc_idx])}
     ens, fit_info = None, None
-    key = json.dumps({"task": spec.name, "level": level, "n": n, "seed": seed, "preset": preset,
+    fit_cfg = EnsembleFitConfig(epochs=cfg.ensemble_epochs, lr=cfg.ensemble_lr, split_seed=seed)
+    # the cache is keyed by the data's digests and the whole fit: new data never meets an old model
+    key = json.dumps({"task": spec.name, "level": level, "n": n, "seed": seed, "data_sha256": off["meta"].get("sha256"),
                       "members": cfg.ensemble_members, "hidden": list(cfg.ensemble_hidden),
-                      "epochs": cfg.ensemble_epochs, "lr": cfg.ensemble_lr}, sort_keys=True)
+                      "fit": asdict(fit_cfg)}, sort_keys=True)
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"ensemble_{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
@@ -130,15 +132,14 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
                                member_seeds=[1000 * seed + k for k in range(cfg.ensemble_members)])
         if device is not None:
             ens = ens.to(device)
-        rep = fit_ensemble(ens, offline["s"], offline["a"], offline["s_next"],
-                           EnsembleFitConfig(epochs=cfg.ensemble_epochs, lr=cfg.ensemble_lr, split_seed=seed))
+        rep = fit_ensemble(ens, offline["s"], offline["a"], offline["s_next"], fit_cfg)
         fit_info = {"best_epoch": rep.best_epoch, "best_holdout_mse": rep.best_holdout_mse,
                     "wall_s": time.time() - t0, "key": json.loads(key)}
         if path is not None:
             save_ensemble(ens, path)
             from .utils import write_json_atomic
             write_json_atomic(path.with_suffix(".fit.json"), fit_info)
-    return {"task": spec.name, "offline": offline, "offline_level": level, "expert": expert,
+    return {"task": spec.name, "offline": offline, "offline_level": level, "expert": expert, "key": key,
             "expert_bc": expert_bc, "ensemble": ens, "fit": fit_info, "pool": pool,
             "pool_return": float(np.mean(pool["meta"]["episode_returns"]))}
 
@@ -171,7 +172,7 @@ def new_policy(task: str, cfg: ReproConfig, seed: int, hidden=None) -> GaussianP
 def run_valuedice(prep: dict, cfg: ReproConfig, seed: int) -> dict:
     task = prep["task"]
     pol = new_policy(task, cfg, seed, cfg.valuedice_hidden)
-    g = torch.Generator().manual_seed(seed)
+    g = torch.Generator().manual_seed(10_000 + seed)   # not the policy initialisation's stream
     # warm start as MILO's: one epoch of MSE BC on the offline data (the paper, Section 6.1)
     behaviour_cloning(pol, prep["offline"]["s"], prep["offline"]["a"], BCConfig(loss="mse", epochs=1), g)
     env = make(task)
@@ -187,11 +188,15 @@ def run_valuedice(prep: dict, cfg: ReproConfig, seed: int) -> dict:
 def run_bc(prep: dict, cfg: ReproConfig, seed: int, data: str) -> dict:
     s, a = prep["expert_bc"]["s"], prep["expert_bc"]["a"]
     epochs = cfg.bc_epochs
+    g = torch.Generator().manual_seed(10_000 + seed)
     if data == "offline_expert":
-        s, a = torch.cat([s, prep["offline"]["s"]]), torch.cat([a, prep["offline"]["a"]])
-        epochs = max(1, epochs * len(prep["expert_bc"]["s"]) // len(s))   # the same number of steps
+        # the same number of gradient steps on the same number of samples: one pass over
+        # epochs * n_e rows drawn uniformly from offline + expert
+        s_all, a_all = torch.cat([s, prep["offline"]["s"]]), torch.cat([a, prep["offline"]["a"]])
+        idx = torch.randint(len(s_all), (epochs * len(s),), generator=g)
+        s, a, epochs = s_all[idx], a_all[idx], 1
     pol = new_policy(prep["task"], cfg, seed)
-    losses = behaviour_cloning(pol, s, a, BCConfig(loss="nll", epochs=epochs), torch.Generator().manual_seed(seed))
+    losses = behaviour_cloning(pol, s, a, BCConfig(loss="nll", epochs=epochs), g)
     ev = evaluate(prep["task"], pol, cfg.eval_episodes)
     return {"curve": [{"iteration": 0, **{k: ev[k] for k in ("return_mean", "return_std")}}],
             "final": ev, "bc_losses": losses[-1:], "policy": pol}
@@ -211,8 +216,18 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir
         ev = evaluate(task, policy, cfg.eval_episodes)
         return {"return_mean": ev["return_mean"], "return_std": ev["return_std"], "wall_s": time.time() - t0}
 
+    if out_dir is not None:   # a checkpoint of another configuration or other data is not resumed
+        out_dir = Path(out_dir)
+        run_key = {"data": json.loads(prep["key"]), "config": asdict(cfg), "use_penalty": use_penalty,
+                   "lambda_penalty": lam}
+        key_file = out_dir / "run_key.json"
+        if key_file.exists() and json.loads(key_file.read_text()) != json.loads(json.dumps(run_key)):
+            raise ValueError(f"{out_dir} holds a checkpoint of another configuration or other data; "
+                             f"delete it to start over")
+        from .utils import write_json_atomic
+        write_json_atomic(key_file, run_key)
     mcfg = MiloConfig(iterations=cfg.iterations, rollouts_per_iter=max(1, cfg.samples_per_iter // spec.horizon),
-                      horizon=spec.horizon, lambda_penalty=lam, use_penalty=use_penalty, seed=seed,
+                      horizon=spec.horizon, lambda_penalty=lam, use_penalty=use_penalty, seed=10_000 + seed,
                       normalize_w=cfg.normalize_w, cost_clip=cfg.cost_clip, npg=cfg.npg, pg=cfg.pg,
                       progress=progress, checkpoint_every=5)
     m = Milo(prep["ensemble"], prep["offline"], prep["expert"], pol, val, mcfg, terminated_fn=termination_fn(task),

@@ -7,10 +7,12 @@ d(s, a, s') = nu(s, a) - gamma nu(s', a'), a' ~ pi(.|s'))
 
 where "mix" weighs expert transitions by 1 - alpha and offline ("replay") transitions by alpha;
 nu minimises J (with a gradient penalty), pi maximises it. Offline means the replay buffer is the
-fixed offline data: there is no environment interaction. With alpha = 0 the offline data drops
-out completely and only the expert pairs remain, so we keep the original paper's alpha = 0.1
-(the replay regulariser) and its gradient penalty 10 on nu. ValueDICE needs s' for its expert
-pairs; it gets them from the same expert transitions (more than MILO's (s, a) pairs).
+fixed offline data: there is no environment interaction. With alpha = 0 the offline data enters
+only through the gradient penalty, so we keep the original paper's alpha = 0.1 (the replay
+regulariser) and its gradient penalty 10 on nu. ValueDICE needs s' for its expert pairs; it gets
+them from the same expert transitions (more than MILO's (s, a) pairs). Two simplifications: the
+actor's samples are clipped to the action box (the original squashes with tanh), and there are
+no absorbing states (terminal transitions bootstrap like the others).
 """
 from __future__ import annotations
 
@@ -20,7 +22,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .npg import GaussianPolicy, mlp
+from .npg import GaussianPolicy, init_from, mlp
 
 
 @dataclass
@@ -65,6 +67,7 @@ def valuedice(policy: GaussianPolicy, expert: dict, offline: dict, cfg: ValueDic
     """Train ``policy`` in place on expert (s, a, s') and offline (s, a, s'); returns nu."""
     ds, da = policy.obs_dim, policy.act_dim
     nu = mlp((ds + da,) + tuple(cfg.nu_hidden) + (1,), activation=nn.ReLU)
+    init_from(nu, generator)
     opt_nu = torch.optim.Adam(nu.parameters(), lr=cfg.nu_lr)
     opt_pi = torch.optim.Adam(policy.parameters(), lr=cfg.actor_lr)
     es, ea, es2 = expert["s"], expert["a"], expert["s_next"]
@@ -89,13 +92,15 @@ def valuedice(policy: GaussianPolicy, expert: dict, offline: dict, cfg: ValueDic
         nonlinear = log_mixture_mean_exp(d_e, d_o, cfg.alpha)
         linear = (1 - cfg.alpha) * (1 - cfg.gamma) * v(s0, a0).mean() + cfg.alpha * d_o.mean()
         loss = nonlinear - linear
-        # gradient penalty on interpolates of expert and policy inputs
-        x_e = torch.cat([s_e, a_e], -1)
-        x_p = torch.cat([s2_o, a2_o], -1).detach()
-        u = torch.rand(len(x_e), 1, generator=generator)
-        x = (u * x_e + (1 - u) * x_p).requires_grad_(True)
-        g = torch.autograd.grad(nu(x).sum(), x, create_graph=True)[0]
-        gp = cfg.grad_penalty * ((g.norm(dim=-1) - 1) ** 2).mean()
+        # gradient penalty (the original's): on interpolates of expert and offline (s, a), and of
+        # expert and offline (s', pi(s'))
+        gp = 0.0
+        for x_e, x_o in ((torch.cat([s_e, a_e], -1), torch.cat([s_o, a_o], -1)),
+                         (torch.cat([s2_e, a2_e], -1).detach(), torch.cat([s2_o, a2_o], -1).detach())):
+            u = torch.rand(len(x_e), 1, generator=generator)
+            x = (u * x_e + (1 - u) * x_o).requires_grad_(True)
+            g = torch.autograd.grad(nu(x).sum(), x, create_graph=True)[0]
+            gp = gp + cfg.grad_penalty * ((g.norm(dim=-1) - 1) ** 2).mean()
         opt_nu.zero_grad(set_to_none=True), opt_pi.zero_grad(set_to_none=True)
         (loss + gp).backward(retain_graph=True, inputs=list(nu.parameters()))
         pi_loss = -loss + cfg.orthogonal_reg * _orthogonal_penalty(policy)

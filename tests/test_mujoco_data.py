@@ -22,10 +22,10 @@ COMMITTED = [t for t in NAMES if (ROOT / "data" / t / "policies.json").exists()]
 TARGETS = {"Hopper": 3000, "Walker2d": 3000, "HalfCheetah": 5500, "Ant": 3000, "Humanoid": 3000}
 
 
-def tiny_policy(task, mode="sample", seed=0):
+def tiny_policy(task, mode="sample", seed=0, hidden=(16, 16)):
     spec = envs.get_task(task)
     torch.manual_seed(seed)
-    net = SquashedGaussianMLP(spec.obs_dim, spec.act_dim, (16, 16), act_scale=0.4 if task == "Humanoid" else 1.0)
+    net = SquashedGaussianMLP(spec.obs_dim, spec.act_dim, hidden, act_scale=0.4 if task == "Humanoid" else 1.0)
     return DataPolicy("tiny", mode, net, spec.act_dim, -net.act_scale, net.act_scale)
 
 
@@ -60,14 +60,15 @@ def test_policy_npz_round_trip_and_errors(tmp_path):
 
 @pytest.mark.parametrize("mode", ["mean", "sample", "uniform"])
 def test_collect_is_deterministic_and_independent_of_batching(mode):
-    pol = tiny_policy("Hopper", mode)
-    a = md.collect("Hopper", pol, seed=3, n_transitions=700, n_envs=8)
-    b = md.collect("Hopper", pol, seed=3, n_transitions=700, n_envs=3)
-    c = md.collect("Hopper", pol, seed=4, n_transitions=700, n_envs=8)
+    # a 256-wide net (as the experts): batched matmuls would round rows differently per batch size
+    pol = tiny_policy("HalfCheetah", mode, hidden=(256, 256))
+    a = md.collect("HalfCheetah", pol, seed=3, n_transitions=1200, n_envs=16)
+    b = md.collect("HalfCheetah", pol, seed=3, n_transitions=1200, n_envs=1)
+    c = md.collect("HalfCheetah", pol, seed=4, n_transitions=1200, n_envs=16)
     fa = {f: a[f] for f in md.FIELDS}
     assert md.array_digest(fa) == md.array_digest({f: b[f] for f in md.FIELDS})
     assert md.array_digest(fa) != md.array_digest({f: c[f] for f in md.FIELDS})
-    assert len(a["s"]) == 700 and a["truncated"][-1]
+    assert len(a["s"]) == 1200 and a["truncated"][-1] and a["truncated"].sum() == 3   # 500 + 500 + cut
 
 
 def test_collect_episodes_replay_in_the_simulator():
@@ -92,8 +93,12 @@ def test_collect_episodes_replay_in_the_simulator():
 def test_collect_rejects_bad_sizes():
     with pytest.raises(ValueError, match="exactly one"):
         md.collect("Hopper", tiny_policy("Hopper"), 0)
-    with pytest.raises(ValueError, match="positive"):
+    with pytest.raises(ValueError, match="n_episodes must be positive"):
         md.collect("Hopper", tiny_policy("Hopper"), 0, n_episodes=0)
+    with pytest.raises(ValueError, match="n_transitions must be positive"):
+        md.collect("Hopper", tiny_policy("Hopper"), 0, n_transitions=0)
+    with pytest.raises(ValueError, match="n_envs"):
+        md.collect("Hopper", tiny_policy("Hopper"), 0, n_episodes=1, n_envs=0)
 
 
 @pytest.fixture

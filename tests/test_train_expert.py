@@ -53,15 +53,14 @@ def test_resume_refuses_other_arguments(tmp_path):
     assert r.returncode != 0 and "different arguments" in r.stderr
 
 
-def test_exported_actor_folds_the_normaliser():
-    import importlib.util
+def test_policy_file_keeps_the_normaliser_and_clip(tmp_path):
+    """The stored policy is the trained one: normaliser and clip travel in the npz."""
     import torch
-    spec = importlib.util.spec_from_file_location("train_expert", ROOT / "data_scripts" / "train_expert.py")
-    te = importlib.util.module_from_spec(spec)
-    sys.modules["train_expert"] = te  # dataclasses look their module up there
-    spec.loader.exec_module(te)
-    actor = te.NormalizedActor(SquashedGaussianMLP(5, 2, (8, 8)))
-    actor.mean.copy_(torch.randn(5)), actor.std.copy_(torch.rand(5) + 0.1)
-    s = actor.mean + actor.std * torch.randn(100, 5).clamp(-3, 3)   # inside the clip range
-    flat = te.export_actor(actor)
-    torch.testing.assert_close(flat.mean_action(s), actor.net.mean_action(actor.norm(s)))
+    net = SquashedGaussianMLP(5, 2, (8, 8))
+    net.obs_mean.copy_(torch.randn(5)), net.obs_std.copy_(torch.rand(5) + 0.1), net.obs_clip.fill_(10.0)
+    s = net.obs_mean + net.obs_std * 30 * torch.randn(200, 5)      # many beyond the clip
+    back = SquashedGaussianMLP.load_npz(net.save_npz(tmp_path / "p.npz"))
+    assert torch.equal(back.mean_action(s), net.mean_action(s))
+    z = (s - net.obs_mean) / net.obs_std
+    raw = torch.tanh(net.head(net.body(z.clamp(-10, 10)))[:, :2])
+    torch.testing.assert_close(back.mean_action(s), raw)

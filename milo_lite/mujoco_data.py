@@ -300,11 +300,13 @@ def load_task_data(task: str, preset: str, data_dir="data") -> dict[str, dict]:
 
 
 def coverage_mmd(expert_sa: np.ndarray, offline_sa: np.ndarray, generator: torch.Generator,
-                 n_features: int = 512, q: float = 0.1, max_points: int = 20_000) -> float:
+                 n_features: int = 512, q: float = 0.5, max_points: int = 20_000) -> float:
     """RFF-MMD between expert and offline (s, a), on inputs standardised by the offline data.
 
-    The bandwidth is the q-quantile of expert pairwise distances, as MILO's cost uses; up to
-    ``max_points`` rows of each side are used (uniformly drawn)."""
+    The bandwidth is the q-quantile of expert pairwise distances: the median by default (the
+    usual two-sample choice). MILO's cost uses q = 0.1, a kernel narrow enough to tell the
+    policy from the expert near the expert, but under it every dataset far from the expert looks
+    about equally far. Up to ``max_points`` rows of each side are used (uniformly drawn)."""
     from .mmd import RandomFourierFeatures, mmd, quantile_bandwidth
     x_e = torch.as_tensor(expert_sa, dtype=torch.float64)
     x_o = torch.as_tensor(offline_sa, dtype=torch.float64)

@@ -262,7 +262,7 @@ def test_coverage_mmd_matches_the_exact_kernel_mmd():
     gen = torch.Generator().manual_seed(1)
     pe, po = torch.randperm(400, generator=gen), torch.randperm(600, generator=gen)  # the draws inside
     x_e, x_o = x_e[pe], x_o[po]
-    bw = quantile_bandwidth(x_e, 0.1, generator=gen)
+    bw = quantile_bandwidth(x_e, 0.5, generator=gen)
     k = lambda a, b: rbf_kernel(a, b, bw).mean()
     exact = float((k(x_e, x_e) + k(x_o, x_o) - 2 * k(x_e, x_o)).sqrt())
     assert est == pytest.approx(exact, rel=0.05)

@@ -94,3 +94,23 @@ def test_summary_statistics(fake_hopper_data, tmp_path):
     sc = [json.loads((folder / f"bc_expert_seed{k}.json").read_text())["final"]["normalized"] for k in (0, 1)]
     assert s["seeds"] == [0, 1]
     assert s["normalized_mean"] == pytest.approx(np.mean(sc)) and s["normalized_std"] == pytest.approx(np.std(sc))
+
+
+def test_valuedice_imitates_on_a_static_task():
+    """s' = s: the occupancy is the state distribution times pi, so ValueDICE must recover the
+    expert's action rule (a wrong sign anywhere in the saddle point would not)."""
+    from milo_lite.npg import GaussianPolicy
+    from milo_lite.valuedice import ValueDiceConfig, valuedice
+    g = torch.Generator().manual_seed(0)
+    s = torch.rand(2000, 2, generator=g) * 2 - 1
+    rule = lambda x: 0.6 * x[:, :1] - 0.3   # noqa: E731
+    expert = {"s": s[:300], "a": rule(s[:300]), "s_next": s[:300].clone()}
+    offline = {"s": s, "a": torch.rand(2000, 1, generator=g) * 2 - 1, "s_next": s.clone()}
+    pol = GaussianPolicy(2, 1, (32, 32), generator=torch.Generator().manual_seed(1))
+    test = torch.rand(500, 2, generator=g) * 2 - 1
+    with torch.no_grad():
+        err0 = float(((pol.mean(test) - rule(test)) ** 2).mean())
+    valuedice(pol, expert, offline, ValueDiceConfig(iterations=800, actor_lr=1e-3, nu_hidden=(64, 64)), g)
+    with torch.no_grad():
+        err = float(((pol.mean(test) - rule(test)) ** 2).mean())
+    assert err < 0.05 * err0, (err0, err)

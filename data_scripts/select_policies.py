@@ -55,6 +55,11 @@ def main(argv=None) -> Path:
     if not log:
         raise FileNotFoundError(f"{run}: no snapshots with log entries")
     run_info = json.loads((run / "run.json").read_text()) if (run / "run.json").exists() else {}
+    if not run_info and (run / "checkpoint.pt").exists():   # a run still going: its checkpoint's arguments
+        import torch
+        args = torch.load(run / "checkpoint.pt", weights_only=True)["args"]
+        flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in args.items() if not isinstance(v, bool) and v != "")
+        run_info = {"args": args, "command": f"python data_scripts/train_expert.py {flags}"}
     env = make(spec)
     low, high = float(env.action_space.low[0]), float(env.action_space.high[0])
     env.close()

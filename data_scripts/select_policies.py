@@ -5,8 +5,9 @@
 - expert: of the three snapshots with the best training-time evaluation, the one with the best
   mean-action return over 50 episodes (acting by its mean action, as the expert pool does), then
   reported on 50 other episodes;
-- behaviour_50 / behaviour_25: the snapshots whose sampled-action return (10 episodes) is nearest
-  50% / 25% of the expert's; then evaluated over 50 episodes, sampling actions, as they make data;
+- behaviour_25: the snapshot whose sampled-action return (10 screening episodes) is nearest 25% of
+  the expert's; behaviour_50: of the snapshots that screened above it, the one nearest 50%; both
+  then evaluated over 50 other episodes, sampling actions, as they make data;
 - random: uniform actions.
 Writes data/<task>/policies/<name>.npz and data/<task>/policies.json (returns of all 50 episodes,
 the training command and wall time up to the snapshot, seeds, versions).
@@ -78,9 +79,12 @@ def main(argv=None) -> Path:
     screen = {r["step"]: float(returns(spec.name, policy(r["step"], "sample", "screen"), a.screen_episodes,
                                        SCREEN_SEED).mean()) for r in log}
     chosen = {"expert": (s_exp, "mean")}
-    for name, frac in (("behaviour_50", 0.5), ("behaviour_25", 0.25)):
-        free = [s for s in screen if s not in {c[0] for c in chosen.values()}] or list(screen)
-        chosen[name] = (min(free, key=lambda s: abs(screen[s] - frac * r_exp)), "sample")
+    # ~25% first, then ~50% among the snapshots that screened better than it, so the two stay
+    # ordered even where no snapshot is near 25% (a weak expert: Humanoid's)
+    s25 = min((s for s in screen if s != s_exp), key=lambda s: abs(screen[s] - 0.25 * r_exp))
+    above = [s for s in screen if screen[s] > screen[s25] and s != s_exp] or [s for s in screen if s != s25]
+    s50 = min(above, key=lambda s: abs(screen[s] - 0.5 * r_exp))
+    chosen |= {"behaviour_50": (s50, "sample"), "behaviour_25": (s25, "sample")}
     chosen["random"] = (None, "uniform")
 
     out = Path(a.data_dir) / spec.name

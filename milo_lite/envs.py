@@ -399,3 +399,26 @@ def _track_root(env: MiloEnv) -> None:
     cam.type = mujoco.mjtCamera.mjCAMERA_TRACKING
     if cam.trackbodyid < 1:
         cam.trackbodyid = 1  # the root body (torso) in all five models
+
+
+def save_video(frames: np.ndarray, path, fps: int | None = None, task: str | TaskSpec | None = None):
+    """Write frames (n, h, w, 3) uint8 as an animated GIF (Pillow: no ffmpeg needed).
+
+    ``fps`` defaults to the task's real time (1 / dt) when ``task`` is given, else 25."""
+    from pathlib import Path
+
+    from PIL import Image
+    frames = np.asarray(frames)
+    if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8 or len(frames) == 0:
+        raise ValueError(f"frames must be a non-empty uint8 array (n, h, w, 3), got {frames.dtype} {frames.shape}")
+    if fps is None:
+        fps = round(1 / get_task(task).dt) if task is not None else 25
+    path = Path(path)
+    if path.suffix.lower() != ".gif":
+        raise ValueError(f"save_video writes GIF files, got {path.name!r}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    imgs = [Image.fromarray(f) for f in frames]
+    tmp = path.with_name(path.stem + ".tmp.gif")
+    imgs[0].save(tmp, save_all=True, append_images=imgs[1:], duration=round(1000 / fps), loop=0)
+    tmp.replace(path)
+    return path

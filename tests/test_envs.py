@@ -248,3 +248,19 @@ def test_render_frames(monkeypatch):
         pytest.skip(f"no OpenGL context here (set MUJOCO_GL=egl or osmesa): {e}")
     assert frames.shape == (4, 48, 64, 3) and frames.dtype == np.uint8
     assert frames.std() > 0  # not a blank image
+
+
+def test_save_video_round_trip(tmp_path):
+    from PIL import Image, ImageSequence
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 255, (5, 24, 32, 3), dtype=np.uint8)
+    frames[:, :4] = 0     # distinct frames, some structure
+    p = envs.save_video(frames, tmp_path / "v.gif", task="Hopper")
+    im = Image.open(p)
+    got = [np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(im)]
+    assert len(got) == 5 and got[0].shape == (24, 32, 3)
+    assert im.info["duration"] == 20        # Hopper's dt = 0.02 s: real time
+    with pytest.raises(ValueError, match="uint8"):
+        envs.save_video(frames.astype(float), tmp_path / "w.gif")
+    with pytest.raises(ValueError, match="GIF"):
+        envs.save_video(frames, tmp_path / "w.mp4")

@@ -14,7 +14,6 @@ normalised scores over the seeds found, with the paper's number beside ours wher
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path

@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from milo_lite.data_policies import DataPolicy, SquashedGaussianMLP  # noqa: E402
-from milo_lite.envs import get_task, make  # noqa: E402
+from milo_lite.envs import action_bounds, get_task  # noqa: E402
 from milo_lite.mujoco_data import collect  # noqa: E402
 from milo_lite.utils import command_line, versions, write_json_atomic  # noqa: E402
 
@@ -61,9 +61,7 @@ def main(argv=None) -> Path:
         args = torch.load(run / "checkpoint.pt", weights_only=True)["args"]
         flags = " ".join(f"--{k.replace('_', '-')} {v}" for k, v in args.items() if not isinstance(v, bool) and v != "")
         run_info = {"args": args, "command": f"python data_scripts/train_expert.py {flags}"}
-    env = make(spec)
-    low, high = float(env.action_space.low[0]), float(env.action_space.high[0])
-    env.close()
+    low, high = action_bounds(spec)
 
     def policy(step, mode, name):
         net = None if step is None else SquashedGaussianMLP.load_npz(run / "snapshots" / f"step{step}.npz")

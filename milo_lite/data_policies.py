@@ -142,15 +142,13 @@ def load_policies(task: str, data_dir="data") -> dict:
 
 def load_policy(task: str, name: str, data_dir="data") -> DataPolicy:
     """One of the task's committed policies ("expert", "behaviour_50", "behaviour_25", "random")."""
-    from .envs import get_task, make
+    from .envs import action_bounds, get_task
     meta = load_policies(task, data_dir)
     entry = meta["policies"].get(name)
     if entry is None:
         raise ValueError(f"task {task}: no policy {name!r} (has {sorted(meta['policies'])})")
     spec = get_task(task)
-    env = make(spec)
-    low, high = float(env.action_space.low[0]), float(env.action_space.high[0])
-    env.close()
+    low, high = action_bounds(spec)
     net = None
     if entry["act"] != "uniform":
         net = SquashedGaussianMLP.load_npz(Path(data_dir) / task / entry["file"])

@@ -338,6 +338,14 @@ def make(task: str | TaskSpec, seed: int | None = None, **kwargs: Any) -> MiloEn
     return MiloEnv(task, seed=seed, **kwargs)
 
 
+def action_bounds(task: str | TaskSpec) -> tuple[float, float]:
+    """The (low, high) of the task's action box (the same for every dimension)."""
+    env = make(task)
+    low, high = float(env.action_space.low[0]), float(env.action_space.high[0])
+    env.close()
+    return low, high
+
+
 def register_envs() -> None:
     """Register MiloHopper-v0 ... MiloHumanoid-v0 with gymnasium (idempotent)."""
     for spec in TASKS.values():

@@ -18,9 +18,9 @@ import torch
 
 from . import mujoco_data
 from .bc import BCConfig, behaviour_cloning
-from .envs import get_task, make, termination_fn
+from .envs import action_bounds, get_task, make, termination_fn
 from .milo import Milo, MiloConfig
-from .models import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, holdout_mse, load_ensemble, save_ensemble
+from .models import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ensemble, save_ensemble
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
 from .presets import get_preset
 from .valuedice import ValueDiceConfig, valuedice
@@ -175,9 +175,7 @@ def run_valuedice(prep: dict, cfg: ReproConfig, seed: int) -> dict:
     g = torch.Generator().manual_seed(10_000 + seed)   # not the policy initialisation's stream
     # warm start as MILO's: one epoch of MSE BC on the offline data (the paper, Section 6.1)
     behaviour_cloning(pol, prep["offline"]["s"], prep["offline"]["a"], BCConfig(loss="mse", epochs=1), g)
-    env = make(task)
-    low, high = float(env.action_space.low[0]), float(env.action_space.high[0])
-    env.close()
+    low, high = action_bounds(task)
     log = []
     valuedice(pol, prep["expert"], prep["offline"], cfg.valuedice, g, low, high, log=log.append)
     ev = evaluate(task, pol, cfg.eval_episodes)

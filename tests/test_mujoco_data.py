@@ -2,7 +2,6 @@
 
 Checks against the simulator itself (rewards, terminations, s' == next s) and against
 independent recomputation (digests, a second run, a different batching)."""
-import json
 import shutil
 import subprocess
 import sys

@@ -7,8 +7,11 @@
 `run` writes results/<task>/<preset>/<method>_seed<K>.json (atomically): the curve (iteration,
 real-simulator return mean/std over the evaluation episodes, model MMD, mean penalty, wall
 time), the final score of the LAST iterate (raw and normalised), config, preset, command,
-versions. Checkpoints live in results/<task>/scratch/ (not committed): a killed run resumes.
-`summary` writes results/<task>/<preset>/summary.json: per method the mean and std of the final
+versions; the final policy beside it as <method>_seed<K>.policy.pt (a state dict, loaded with
+weights_only=True by mujoco_experiments.load_result_policy). Checkpoints live in results/<task>/scratch/ (not committed): a killed run resumes.
+Variants (`--offline LEVEL`, `--n-expert N`, `--expert-trajectories N`) go to a subfolder
+results/<task>/<preset>/<variant>/ (offline_random, expert_pairs2000, expert_traj1, ...).
+`summary` writes results/<task>/<preset>[/<variant>]/summary.json: per method the mean and std of the final
 normalised scores over the seeds found, with the paper's number beside ours where it gives one.
 """
 from __future__ import annotations
@@ -28,7 +31,12 @@ from milo_lite import seed_everything  # noqa: E402
 from milo_lite import mujoco_experiments as mx  # noqa: E402
 from milo_lite.envs import get_task  # noqa: E402
 from milo_lite.presets import PRESETS, get_preset  # noqa: E402
-from milo_lite.utils import command_line, read_json, versions, write_json_atomic  # noqa: E402
+from milo_lite.utils import atomic_torch_save, command_line, read_json, versions, write_json_atomic  # noqa: E402
+
+
+def result_folder(a, task: str, preset: str, variant: str) -> Path:
+    folder = Path(a.results) / task / preset
+    return folder if variant == "main" else folder / variant
 
 
 def cmd_run(a) -> Path:
@@ -36,12 +44,16 @@ def cmd_run(a) -> Path:
     preset = get_preset(a.preset)
     spec = get_task(a.task)
     seed_everything(a.seed)
-    out = Path(a.results) / spec.name / preset / f"{a.method}_seed{a.seed}.json"
-    scratch = Path(a.results) / spec.name / "scratch" / preset
+    cfg, variant = mx.variant_config(spec.name, preset, a.offline, a.n_expert, a.expert_trajectories)
+    out = result_folder(a, spec.name, preset, variant) / f"{a.method}_seed{a.seed}.json"
+    scratch = Path(a.results) / spec.name / "scratch" / preset / variant
     t0 = time.time()
-    res = mx.run(spec.name, a.method, a.seed, preset, data_dir=a.data_dir, scratch=scratch, progress=not a.no_progress)
+    res = mx.run(spec.name, a.method, a.seed, preset, data_dir=a.data_dir, scratch=scratch, cfg=cfg,
+                 progress=not a.no_progress)
+    policy = res.pop("policy")
     res |= {"command": command_line(), "versions": versions(), "wall_s": time.time() - t0,
             "threads": a.threads}
+    atomic_torch_save(policy.state_dict(), mx.policy_file(out))
     write_json_atomic(out, res)
     f = res["final"]
     print(f"{spec.name} {a.method} seed {a.seed}: return {f['return_mean']:.0f} ± {f['return_std']:.0f} "
@@ -52,7 +64,8 @@ def cmd_run(a) -> Path:
 def cmd_summary(a) -> Path:
     preset = get_preset(a.preset)
     spec = get_task(a.task)
-    folder = Path(a.results) / spec.name / preset
+    _, variant = mx.variant_config(spec.name, preset, a.offline, a.n_expert, a.expert_trajectories)
+    folder = result_folder(a, spec.name, preset, variant)
     rows = {}
     for m in mx.METHODS:
         files = sorted(folder.glob(f"{m}_seed*.json"))
@@ -66,9 +79,11 @@ def cmd_summary(a) -> Path:
                    "normalized_random_std": float(sr.std()),
                    "return_mean": float(np.mean([r["final"]["return_mean"] for r in res])),
                    "files": [f.name for f in files]}
-        if m == "milo" and spec.name in mx.PAPER_MILO_SCORE:
-            rows[m]["paper_normalized"] = mx.PAPER_MILO_SCORE[spec.name]
-    out = write_json_atomic(folder / "summary.json", {"task": spec.name, "preset": preset, "methods": rows,
+        paper = mx.paper_score(spec.name, m, variant)
+        if paper is not None:
+            rows[m]["paper_normalized"] = paper
+    out = write_json_atomic(folder / "summary.json", {"task": spec.name, "preset": preset, "variant": variant,
+                                                      "methods": rows,
                                                       "command": command_line(), "versions": versions()})
     for m, r in rows.items():
         print(f"{spec.name} {m}: {r['normalized_mean']:.2f} ± {r['normalized_std']:.2f} over seeds {r['seeds']}")
@@ -88,6 +103,12 @@ def main(argv=None):
     s.add_argument("--task", required=True)
     for q in (r, s):
         q.add_argument("--preset", default=None, choices=PRESETS)
+        q.add_argument("--offline", default="main", choices=("main",) + mx.OFFLINE_LEVELS,
+                       help="offline dataset (Table 3's coverage experiment); results go to <preset>/offline_<level>/")
+        q.add_argument("--n-expert", type=int, default=None,
+                       help="expert (s, a) pairs (default: the task's); results go to <preset>/expert_pairs<N>/")
+        q.add_argument("--expert-trajectories", type=int, default=0,
+                       help="whole expert trajectories instead of pairs; results go to <preset>/expert_traj<N>/")
         q.add_argument("--results", default=str(ROOT / "results"))
         q.add_argument("--data-dir", default=str(ROOT / "data"))
     a = p.parse_args(argv)

@@ -293,10 +293,14 @@ def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, off
     return written
 
 
-def load_task_data(task: str, preset: str, data_dir="data") -> dict[str, dict]:
-    """Every dataset of a task (expert_pool, offline_*) as made by ``make_datasets``."""
+def load_task_data(task: str, preset: str, data_dir="data", names=None) -> dict[str, dict]:
+    """The datasets ``names`` of a task (default: all of expert_pool, offline_*) as made by ``make_datasets``."""
+    names = STREAM if names is None else tuple(names)
+    unknown = [n for n in names if n not in STREAM]
+    if unknown:
+        raise ValueError(f"unknown dataset(s) {unknown}; valid: {', '.join(STREAM)}")
     out = Path(data_dir) / get_task(task).name / preset
-    return {f: load(out / f, task) for f in STREAM}
+    return {f: load(out / f, task) for f in names}
 
 
 def coverage_mmd(expert_sa: np.ndarray, offline_sa: np.ndarray, generator: torch.Generator,

@@ -62,8 +62,8 @@ class ReproConfig:
     pg: PGConfig = field(default_factory=PGConfig)
     policy_hidden: tuple = (32, 32)
     value_hidden: tuple = (128, 128)
-    bc_epochs: int = 200
-    """Epochs of the BC baselines on the expert pairs (offline + expert: the same number of steps)."""
+    bc_epochs: int = 1000
+    """Epochs of the BC baselines on the expert pairs (the paper's 1000; offline + expert: the same number of steps)."""
     valuedice: ValueDiceConfig = field(default_factory=ValueDiceConfig)
     valuedice_hidden: tuple = (256, 256)
     """ValueDICE's actor (the original's size; its policy class is the same Gaussian MLP)."""
@@ -80,10 +80,51 @@ def config_for(task: str, preset: str | None = None) -> ReproConfig:
         return replace(base, ensemble_hidden=(64, 64), ensemble_epochs=3, ensemble_lr=1e-3, iterations=3,
                        samples_per_iter=4_000, bc_epochs=20, eval_every=3,
                        valuedice=ValueDiceConfig(iterations=200))
-    if p == "cpu":   # one MILO run within about 45 minutes on 2 cores (see the chapter for the timing)
-        return replace(base, ensemble_hidden=(512, 512), ensemble_epochs=20, ensemble_lr=1e-3, iterations=150,
+    if p == "cpu":   # one (task, seed) on one core of this 2-core machine: ensemble ~10 min, MILO ~3 min
+        return replace(base, ensemble_hidden=(512, 512), ensemble_epochs=15, ensemble_lr=1e-3, iterations=100,
                        samples_per_iter=20_000)
     return base
+
+
+OFFLINE_LEVELS = ("behaviour_50", "behaviour_25", "random")
+# Table 3: MILO's normalised score per offline level (~50%, ~25%, random); Hopper's columns are
+# its 25% (main) / 12% / random datasets, the others' 50% (main) / 25% / random
+PAPER_COVERAGE = {"Hopper": (0.95, 0.66, 0.42), "Walker2d": (0.72, 0.27, 0.23), "HalfCheetah": (0.96, 0.01, 0.01),
+                  "Ant": (1.02, 0.99, 0.21), "Humanoid": (0.88, 0.72, 0.08)}
+
+
+def variant_config(task: str, preset: str | None, offline: str = "main", n_expert: int | None = None,
+                   expert_trajectories: int = 0) -> tuple:
+    """The preset's config with one experiment's change, and the variant's folder name ('main' if none)."""
+    cfg = config_for(task, preset)
+    if offline != "main" and offline not in OFFLINE_LEVELS:
+        raise ValueError(f"offline must be 'main' or one of {OFFLINE_LEVELS}, got {offline!r}")
+    parts = []
+    if offline != "main" and offline != main_offline(task):
+        parts.append(f"offline_{offline.replace('behaviour_', 'b')}")
+    if n_expert is not None and n_expert != cfg.n_expert:
+        if n_expert < 1:
+            raise ValueError(f"n_expert must be >= 1, got {n_expert}")
+        parts.append(f"expert_pairs{n_expert}")
+    if expert_trajectories:
+        if expert_trajectories < 0:
+            raise ValueError(f"expert_trajectories must be >= 0, got {expert_trajectories}")
+        parts.append(f"expert_traj{expert_trajectories}")
+    cfg = replace(cfg, offline=offline, n_expert=cfg.n_expert if n_expert is None else n_expert,
+                  expert_trajectories=expert_trajectories)
+    return cfg, "_".join(parts) or "main"
+
+
+def paper_score(task: str, method: str, variant: str = "main"):
+    """The paper's normalised score for a (task, method, variant) where it states one, else None."""
+    if method != "milo":
+        return None
+    if variant == "main":
+        return PAPER_MILO_SCORE.get(get_task(task).name)
+    cov = PAPER_COVERAGE.get(get_task(task).name)
+    col = {"offline_b25": 1, "offline_random": 2}.get(variant)
+    # (Hopper's second column is a 12% policy: our Hopper variants are offline_b50 and offline_random)
+    return None if cov is None or col is None else cov[col]
 
 
 def main_offline(task: str) -> str:
@@ -91,11 +132,11 @@ def main_offline(task: str) -> str:
 
 
 def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data", cache_dir=None,
-            device=None, need_model: bool = True) -> dict:
+            device=None, need_model: bool = True, progress: bool = False) -> dict:
     """Data (offline, expert pairs, expert pool) and the fitted ensemble for one seed."""
     spec = get_task(task)
-    d = mujoco_data.load_task_data(spec.name, preset, data_dir)
     level = main_offline(spec.name) if cfg.offline == "main" else cfg.offline
+    d = mujoco_data.load_task_data(spec.name, preset, data_dir, ("expert_pool", f"offline_{level}"))
     off = d[f"offline_{level}"]
     n = len(off["s"]) if cfg.n_offline is None else min(cfg.n_offline, len(off["s"]))
     offline = {k: torch.as_tensor(off[k][:n]) for k in ("s", "a", "s_next")}
@@ -132,7 +173,7 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
                                member_seeds=[1000 * seed + k for k in range(cfg.ensemble_members)])
         if device is not None:
             ens = ens.to(device)
-        rep = fit_ensemble(ens, offline["s"], offline["a"], offline["s_next"], fit_cfg)
+        rep = fit_ensemble(ens, offline["s"], offline["a"], offline["s_next"], replace(fit_cfg, progress=progress))
         fit_info = {"best_epoch": rep.best_epoch, "best_holdout_mse": rep.best_holdout_mse,
                     "wall_s": time.time() - t0, "key": json.loads(key)}
         if path is not None:
@@ -242,7 +283,8 @@ def score(ret: float, expert: float, random: float) -> dict:
 
 def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="data", scratch=None,
         cfg: ReproConfig | None = None, progress: bool = False, device=None) -> dict:
-    """One (task, method, seed): the result dict that ``reproduce.py`` writes (without provenance)."""
+    """One (task, method, seed): the result dict that ``reproduce.py`` writes (without provenance),
+    plus the final policy under "policy" (reproduce.py stores it beside the JSON)."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
     preset = get_preset(preset)
@@ -250,7 +292,7 @@ def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="
     cfg = cfg or config_for(spec.name, preset)
     t0 = time.time()
     prep = prepare(spec.name, cfg, seed, preset, data_dir, cache_dir=scratch, device=device,
-                   need_model=method.startswith("milo"))
+                   need_model=method.startswith("milo"), progress=progress)
     if method.startswith("bc_"):
         res = run_bc(prep, cfg, seed, method[3:])
     elif method == "valuedice":
@@ -266,4 +308,25 @@ def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="
             "offline": prep["offline_level"], "n_offline": len(prep["offline"]["s"]),
             "n_expert_pairs": len(prep["expert"]["s"]), "ensemble_fit": prep["fit"],
             "curve": res["curve"], "final": {**final, **score(final["return_mean"], r_exp, r_rand)},
-            "expert_return": r_exp, "random_return": r_rand, "wall_s": time.time() - t0}
+            "expert_return": r_exp, "random_return": r_rand, "wall_s": time.time() - t0,
+            "policy": res["policy"]}
+
+
+def policy_file(result_file) -> Path:
+    """Where reproduce.py keeps the final policy of a result file (a torch state dict)."""
+    p = Path(result_file)
+    return p.with_name(p.stem + ".policy.pt")
+
+
+def load_result_policy(result_file, result: dict | None = None) -> GaussianPolicy:
+    """The final (last-iterate) policy stored beside ``result_file`` (weights_only=True, no pickle)."""
+    result = result or json.loads(Path(result_file).read_text())
+    cfg = result["config"]
+    hidden = cfg["valuedice_hidden"] if result["method"] == "valuedice" else cfg["policy_hidden"]
+    spec = get_task(result["task"])
+    pol = GaussianPolicy(spec.obs_dim, spec.act_dim, tuple(hidden))
+    path = policy_file(result_file)
+    if not path.exists():
+        raise FileNotFoundError(f"policy {path} of result {result_file} not found")
+    pol.load_state_dict(torch.load(path, weights_only=True))
+    return pol

@@ -14,6 +14,7 @@ METHOD_COLORS = {
     "milo_no_penalty": "#9467bd",
     "milo_knr": "#1f77b4",
     "milo_gp": "#2ca02c",
+    "valuedice": "#8c564b",
     "bound": "#7f7f7f",
 }
 METHOD_COLORS["bc"] = METHOD_COLORS["bc_expert"]
@@ -25,6 +26,7 @@ METHOD_LABELS = {
     "milo_no_penalty": "MILO, no penalty",
     "milo_knr": "MILO (KNR)",
     "milo_gp": "MILO (GP)",
+    "valuedice": "ValueDICE (offline)",
     "bc": "BC (expert data)",
     "bound": "Theorem 1 bound",
 }
@@ -36,6 +38,7 @@ METHOD_SHORT = {
     "milo_no_penalty": "MILO\nno penalty",
     "milo_knr": "MILO\n(KNR)",
     "milo_gp": "MILO\n(GP)",
+    "valuedice": "Value\nDICE",
     "bc": "BC\nexpert",
 }
 

@@ -78,6 +78,36 @@ def test_reproduce_run_is_bit_identical_on_rerun(method, fake_hopper_data, tmp_p
     if method.startswith("milo"):
         assert len(r["curve"]) == r["config"]["iterations"]
         assert {"mmd", "mean_penalty", "return_mean", "wall_s"} <= set(r["curve"][-1])
+    # the stored final policy is the one that earned the reported returns
+    pol = mx.load_result_policy(out)
+    again = mx.evaluate("Hopper", pol, r["config"]["eval_episodes"])
+    assert again["returns"] == f["returns"]
+
+
+def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
+    cfg, v = mx.variant_config("Hopper", "smoke")
+    assert v == "main" and cfg == mx.config_for("Hopper", "smoke")
+    assert mx.variant_config("Hopper", "smoke", "behaviour_25")[1] == "main"      # Hopper's main level
+    cfg, v = mx.variant_config("HalfCheetah", "cpu", "random")
+    assert v == "offline_random" and cfg.offline == "random"
+    cfg, v = mx.variant_config("Walker2d", "cpu", expert_trajectories=1)
+    assert v == "expert_traj1" and cfg.expert_trajectories == 1
+    assert mx.variant_config("Walker2d", "cpu", n_expert=2000)[1] == "expert_pairs2000"
+    with pytest.raises(ValueError, match="offline"):
+        mx.variant_config("Hopper", "cpu", "behaviour_99")
+    assert mx.paper_score("HalfCheetah", "milo", "offline_random") == 0.01
+    assert mx.paper_score("Hopper", "milo", "offline_b50") is None and mx.paper_score("Hopper", "bc_expert") is None
+    # a variant run lands in its folder and uses the data it names
+    res = tmp_path / "results"
+    subprocess.run([sys.executable, "data_scripts/reproduce.py", "run", "--task", "Hopper", "--method", "bc_offline_expert",
+                    "--seed", "0", "--preset", "smoke", "--results", str(res), "--data-dir", str(fake_hopper_data),
+                    "--no-progress", "--threads", "1", "--offline", "random", "--expert-trajectories", "1"],
+                   cwd=ROOT, check=True, capture_output=True)
+    r = json.loads((res / "Hopper" / "smoke" / "offline_random_expert_traj1" / "bc_offline_expert_seed0.json").read_text())
+    from milo_lite import mujoco_data
+    pool = mujoco_data.load(fake_hopper_data / "Hopper" / "smoke" / "expert_pool", "Hopper")
+    lengths = [e.stop - e.start for e in mujoco_data.episodes(pool)]
+    assert r["offline"] == "random" and r["n_offline"] == 300 and r["n_expert_pairs"] in lengths
 
 
 def test_summary_statistics(fake_hopper_data, tmp_path):

@@ -1,0 +1,112 @@
+"""Result files and figures of the chapters "Neural MILO on MuJoCo" and "Reproducing the paper".
+
+Every number plotted here is read from a result file written by ``data_scripts/reproduce.py``.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from . import style
+from .mujoco_experiments import METHODS
+
+BASELINES = ("bc_expert", "bc_offline_expert", "valuedice")
+
+
+def load_results(folder) -> dict:
+    """{method: [result dicts sorted by seed]} for the result files in one folder."""
+    folder = Path(folder)
+    out = {}
+    for m in METHODS:
+        files = sorted(folder.glob(f"{m}_seed*.json"), key=lambda f: int(f.stem.rsplit("seed", 1)[1]))
+        if files:
+            out[m] = [json.loads(f.read_text()) for f in files]
+    return out
+
+
+def final_scores(results: dict, key: str = "normalized") -> dict:
+    """{method: array of the final (last-iterate) normalised scores over seeds}."""
+    return {m: np.array([r["final"][key] for r in rs]) for m, rs in results.items()}
+
+
+def curve_matrix(runs: list, key: str = "return_mean"):
+    """Iterations where every seed was evaluated, and (seeds, points) normalised returns."""
+    its = None
+    for r in runs:
+        got = {c["iteration"] for c in r["curve"] if c.get(key) == c.get(key)}   # drop NaN (no eval)
+        its = got if its is None else its & got
+    its = sorted(its)
+    y = np.array([[next(c[key] for c in r["curve"] if c["iteration"] == i) / r["expert_return"] for i in its]
+                  for r in runs])
+    return np.array(its), y
+
+
+def learning_curves(by_task: dict, milo_methods=("milo",), baselines=BASELINES, title_suffix: str = ""):
+    """Figure 2: MILO's normalised return against iterations (mean and band of one std over seeds),
+    with the baselines' final levels as horizontal lines; one panel per task."""
+    fig, axes = style.subplots(len(by_task), width=2.5, height=2.1, squeeze=False)
+    for ax, (task, res) in zip(axes[0], by_task.items()):
+        for m in milo_methods:
+            if m not in res:
+                continue
+            its, y = curve_matrix(res[m])
+            mu, sd = y.mean(0), y.std(0)
+            ax.plot(its, mu, color=style.color(m), label=f"{style.label(m)} ({len(y)} seeds)")
+            ax.fill_between(its, mu - sd, mu + sd, color=style.color(m), alpha=0.2, lw=0)
+        for m in baselines:
+            if m in res:
+                sc = final_scores({m: res[m]})[m]
+                ax.axhline(sc.mean(), color=style.color(m), ls="--", lw=1.1, label=style.label(m))
+        ax.axhline(1.0, color="k", ls=":", lw=0.8, label="expert")
+        ax.set_title(task + title_suffix)
+        ax.set_xlabel("MILO iteration")
+        ax.set_ylim(bottom=min(-0.05, ax.get_ylim()[0]))
+    axes[0][0].set_ylabel("return / expert return")
+    axes[0][-1].legend(loc="center left", bbox_to_anchor=(1.0, 0.5))
+    fig.tight_layout()
+    return fig
+
+
+def score_bars(by_task: dict, methods=("milo",) + BASELINES, paper: dict | None = None):
+    """Final normalised scores per task and method (mean, one std over seeds, the seeds as points);
+    the paper's MILO score as a black tick where given."""
+    fig, ax = style.subplots(width=5.6, height=2.3)
+    tasks = list(by_task)
+    x = np.arange(len(tasks))
+    wdt = 0.8 / len(methods)
+    for k, m in enumerate(methods):
+        for i, t in enumerate(tasks):
+            if m not in by_task[t]:
+                continue
+            sc = final_scores({m: by_task[t][m]})[m]
+            xi = x[i] + (k - (len(methods) - 1) / 2) * wdt
+            ax.bar(xi, sc.mean(), wdt, yerr=sc.std(), color=style.color(m), capsize=2,
+                   label=style.label(m) if i == 0 else None)
+            ax.plot(np.full(len(sc), xi), sc, "k.", ms=2.5)
+            if paper and m == "milo" and t in paper:
+                ax.plot([xi - wdt / 2, xi + wdt / 2], [paper[t]] * 2, "k-", lw=2,
+                        label="paper (MILO)" if i == 0 else None)
+    ax.axhline(1.0, color="k", ls=":", lw=0.8)
+    ax.set_xticks(x, tasks)
+    ax.set_ylabel("return / expert return")
+    ax.legend(loc="center left", bbox_to_anchor=(1.0, 0.5))
+    fig.tight_layout()
+    return fig
+
+
+def frame_strip(frames: dict, every: int, n: int = 5):
+    """Rows of rendered frames, one row per policy, frames every ``every`` steps (Figure 1)."""
+    fig, axes = style.subplots(n, len(frames), width=1.2, height=1.25, squeeze=False)
+    for r, (name, fr) in enumerate(frames.items()):
+        for c in range(n):
+            ax = axes[r][c]
+            t = min(c * every, len(fr) - 1)
+            ax.imshow(fr[t])
+            ax.set_xticks([]), ax.set_yticks([]), ax.grid(False)
+            if c == 0:
+                ax.set_ylabel(name, fontsize=7.5)
+            ax.set_title(f"step {t}" + (" (end)" if t < c * every else ""), fontsize=7)
+    fig.tight_layout(pad=0.2)
+    return fig

@@ -20,6 +20,8 @@ parts:
     numbered: true
     chapters:
       - file: book/data
+      - file: book/neural_milo
+      - file: book/reproducing
   - caption: Appendices
     chapters:
       - file: book/appendix_performance

@@ -9,8 +9,8 @@ real-simulator return mean/std over the evaluation episodes, model MMD, mean pen
 time), the final score of the LAST iterate (raw and normalised), config, preset, command,
 versions; the final policy beside it as <method>_seed<K>.policy.pt (a state dict, loaded with
 weights_only=True by mujoco_experiments.load_result_policy). Checkpoints live in results/<task>/scratch/ (not committed): a killed run resumes.
-Variants (`--offline LEVEL`, `--n-expert N`, `--expert-trajectories N`) go to a subfolder
-results/<task>/<preset>/<variant>/ (offline_random, expert_pairs2000, expert_traj1, ...).
+Variants (`--offline LEVEL`, `--n-expert N`, `--expert-trajectories N`, `--max-kl X`) go to a subfolder
+results/<task>/<preset>/<variant>/ (offline_random, expert_pairs2000, expert_traj1, max_kl0.01, ...).
 `summary` writes results/<task>/<preset>[/<variant>]/summary.json: per method the mean and std of the final
 normalised scores over the seeds found, with the paper's number beside ours where it gives one.
 """
@@ -44,12 +44,12 @@ def cmd_run(a) -> Path:
     preset = get_preset(a.preset)
     spec = get_task(a.task)
     seed_everything(a.seed)
-    cfg, variant = mx.variant_config(spec.name, preset, a.offline, a.n_expert, a.expert_trajectories)
+    cfg, variant = mx.variant_config(spec.name, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl)
     out = result_folder(a, spec.name, preset, variant) / f"{a.method}_seed{a.seed}.json"
     scratch = Path(a.results) / spec.name / "scratch" / preset / variant
     t0 = time.time()
     res = mx.run(spec.name, a.method, a.seed, preset, data_dir=a.data_dir, scratch=scratch, cfg=cfg,
-                 progress=not a.no_progress)
+                 progress=not a.no_progress, ensemble_cache=scratch.parent / "main")
     policy = res.pop("policy")
     res |= {"command": command_line(), "versions": versions(), "wall_s": time.time() - t0,
             "threads": a.threads}
@@ -64,7 +64,7 @@ def cmd_run(a) -> Path:
 def cmd_summary(a) -> Path:
     preset = get_preset(a.preset)
     spec = get_task(a.task)
-    _, variant = mx.variant_config(spec.name, preset, a.offline, a.n_expert, a.expert_trajectories)
+    _, variant = mx.variant_config(spec.name, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl)
     folder = result_folder(a, spec.name, preset, variant)
     rows = {}
     for m in mx.METHODS:
@@ -109,6 +109,8 @@ def main(argv=None):
                        help="expert (s, a) pairs (default: the task's); results go to <preset>/expert_pairs<N>/")
         q.add_argument("--expert-trajectories", type=int, default=0,
                        help="whole expert trajectories instead of pairs; results go to <preset>/expert_traj<N>/")
+        q.add_argument("--max-kl", type=float, default=None,
+                       help="NPG's KL bound (default: the preset's); results go to <preset>/max_kl<X>/")
         q.add_argument("--results", default=str(ROOT / "results"))
         q.add_argument("--data-dir", default=str(ROOT / "data"))
     a = p.parse_args(argv)

@@ -20,7 +20,8 @@ from . import mujoco_data
 from .bc import BCConfig, behaviour_cloning
 from .envs import action_bounds, get_task, make, termination_fn
 from .milo import Milo, MiloConfig
-from .models import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ensemble, save_ensemble
+from .models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ensemble, resolve_precision,
+                     save_ensemble)
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
 from .presets import get_preset
 from .valuedice import ValueDiceConfig, valuedice
@@ -80,9 +81,10 @@ def config_for(task: str, preset: str | None = None) -> ReproConfig:
         return replace(base, ensemble_hidden=(64, 64), ensemble_epochs=3, ensemble_lr=1e-3, iterations=3,
                        samples_per_iter=4_000, bc_epochs=20, eval_every=3,
                        valuedice=ValueDiceConfig(iterations=200))
-    if p == "cpu":   # one (task, seed) on one core of this 2-core machine: ensemble ~10 min, MILO ~3 min
+    if p == "cpu":   # one (task, seed) on one core of this 2-core machine: ensemble ~15 min, MILO ~3 min;
+        # a third of the paper's iterations, so the authors' code's KL bound 0.05 (the paper: 0.01)
         return replace(base, ensemble_hidden=(512, 512), ensemble_epochs=15, ensemble_lr=1e-3, iterations=100,
-                       samples_per_iter=20_000)
+                       samples_per_iter=20_000, npg=replace(base.npg, max_kl=0.05))
     return base
 
 
@@ -94,9 +96,13 @@ PAPER_COVERAGE = {"Hopper": (0.95, 0.66, 0.42), "Walker2d": (0.72, 0.27, 0.23), 
 
 
 def variant_config(task: str, preset: str | None, offline: str = "main", n_expert: int | None = None,
-                   expert_trajectories: int = 0) -> tuple:
+                   expert_trajectories: int = 0, max_kl: float | None = None) -> tuple:
     """The preset's config with one experiment's change, and the variant's folder name ('main' if none)."""
     cfg = config_for(task, preset)
+    if max_kl is not None and max_kl != cfg.npg.max_kl:
+        if not max_kl > 0:
+            raise ValueError(f"max_kl must be > 0, got {max_kl}")
+        cfg = replace(cfg, npg=replace(cfg.npg, max_kl=float(max_kl)))
     if offline != "main" and offline not in OFFLINE_LEVELS:
         raise ValueError(f"offline must be 'main' or one of {OFFLINE_LEVELS}, got {offline!r}")
     parts = []
@@ -110,6 +116,8 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
         if expert_trajectories < 0:
             raise ValueError(f"expert_trajectories must be >= 0, got {expert_trajectories}")
         parts.append(f"expert_traj{expert_trajectories}")
+    if max_kl is not None and max_kl != config_for(task, preset).npg.max_kl:
+        parts.append(f"max_kl{max_kl:g}")
     cfg = replace(cfg, offline=offline, n_expert=cfg.n_expert if n_expert is None else n_expert,
                   expert_trajectories=expert_trajectories)
     return cfg, "_".join(parts) or "main"
@@ -204,6 +212,18 @@ def evaluate(task: str, policy: GaussianPolicy, n: int, seed: int = EVAL_SEED) -
     return {"return_mean": float(ret.mean()), "return_std": float(ret.std()), "returns": ret.tolist()}
 
 
+def mean_action_fn(policy: GaussianPolicy, task: str):
+    """obs -> the policy's mean action clipped to the action box, as :func:`evaluate` acts (for rendering)."""
+    low, high = action_bounds(task)
+    dev = next(policy.parameters()).device
+
+    def act(obs):
+        with torch.no_grad():
+            a = policy.mean(torch.as_tensor(obs, dtype=torch.float32, device=dev)[None])[0].cpu().numpy()
+        return np.clip(a, low, high)
+    return act
+
+
 def new_policy(task: str, cfg: ReproConfig, seed: int, hidden=None) -> GaussianPolicy:
     spec = get_task(task)
     return GaussianPolicy(spec.obs_dim, spec.act_dim, hidden or cfg.policy_hidden, log_std_init=-0.25,
@@ -282,7 +302,7 @@ def score(ret: float, expert: float, random: float) -> dict:
 
 
 def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="data", scratch=None,
-        cfg: ReproConfig | None = None, progress: bool = False, device=None) -> dict:
+        cfg: ReproConfig | None = None, progress: bool = False, device=None, ensemble_cache=None) -> dict:
     """One (task, method, seed): the result dict that ``reproduce.py`` writes (without provenance),
     plus the final policy under "policy" (reproduce.py stores it beside the JSON)."""
     if method not in METHODS:
@@ -291,7 +311,8 @@ def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="
     spec = get_task(task)
     cfg = cfg or config_for(spec.name, preset)
     t0 = time.time()
-    prep = prepare(spec.name, cfg, seed, preset, data_dir, cache_dir=scratch, device=device,
+    # the ensemble cache (default: scratch) is keyed by data and fit, so variants may share it
+    prep = prepare(spec.name, cfg, seed, preset, data_dir, cache_dir=ensemble_cache or scratch, device=device,
                    need_model=method.startswith("milo"), progress=progress)
     if method.startswith("bc_"):
         res = run_bc(prep, cfg, seed, method[3:])
@@ -304,11 +325,14 @@ def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="
     pols = load_policies(spec.name, data_dir)["policies"]
     r_exp, r_rand = pols["expert"]["return_mean"], pols["random"]["return_mean"]
     final = res["final"]
+    lam = PAPER_LAMBDA[spec.name] if cfg.lambda_penalty is None else cfg.lambda_penalty
     return {"task": spec.name, "method": method, "seed": seed, "preset": preset, "config": asdict(cfg),
+            "lambda_penalty": lam if method.startswith("milo") else None,
             "offline": prep["offline_level"], "n_offline": len(prep["offline"]["s"]),
             "n_expert_pairs": len(prep["expert"]["s"]), "ensemble_fit": prep["fit"],
             "curve": res["curve"], "final": {**final, **score(final["return_mean"], r_exp, r_rand)},
             "expert_return": r_exp, "random_return": r_rand, "wall_s": time.time() - t0,
+            "model_precision": str(resolve_precision("auto", device or "cpu")).replace("torch.", ""),
             "policy": res["policy"]}
 
 

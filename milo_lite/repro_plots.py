@@ -94,19 +94,3 @@ def score_bars(by_task: dict, methods=("milo",) + BASELINES, paper: dict | None 
     ax.legend(loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.tight_layout()
     return fig
-
-
-def frame_strip(frames: dict, every: int, n: int = 5):
-    """Rows of rendered frames, one row per policy, frames every ``every`` steps (Figure 1)."""
-    fig, axes = style.subplots(n, len(frames), width=1.2, height=1.25, squeeze=False)
-    for r, (name, fr) in enumerate(frames.items()):
-        for c in range(n):
-            ax = axes[r][c]
-            t = min(c * every, len(fr) - 1)
-            ax.imshow(fr[t])
-            ax.set_xticks([]), ax.set_yticks([]), ax.grid(False)
-            if c == 0:
-                ax.set_ylabel(name, fontsize=7.5)
-            ax.set_title(f"step {t}" + (" (end)" if t < c * every else ""), fontsize=7)
-    fig.tight_layout(pad=0.2)
-    return fig

@@ -93,6 +93,9 @@ def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
     cfg, v = mx.variant_config("Walker2d", "cpu", expert_trajectories=1)
     assert v == "expert_traj1" and cfg.expert_trajectories == 1
     assert mx.variant_config("Walker2d", "cpu", n_expert=2000)[1] == "expert_pairs2000"
+    cfg, v = mx.variant_config("Hopper", "cpu", max_kl=0.01)
+    assert v == "max_kl0.01" and cfg.npg.max_kl == 0.01
+    assert mx.variant_config("Hopper", "cpu", max_kl=mx.config_for("Hopper", "cpu").npg.max_kl)[1] == "main"
     with pytest.raises(ValueError, match="offline"):
         mx.variant_config("Hopper", "cpu", "behaviour_99")
     assert mx.paper_score("HalfCheetah", "milo", "offline_random") == 0.01
@@ -144,3 +147,20 @@ def test_valuedice_imitates_on_a_static_task():
     with torch.no_grad():
         err = float(((pol.mean(test) - rule(test)) ** 2).mean())
     assert err < 0.05 * err0, (err0, err)
+
+
+def test_a_variant_reuses_the_seeds_ensemble(fake_hopper_data, tmp_path):
+    """--max-kl changes only the policy step: the variant loads the main run's cached ensemble."""
+    res = tmp_path / "results"
+    base = [sys.executable, "data_scripts/reproduce.py", "run", "--task", "Hopper", "--method", "milo", "--seed", "0",
+            "--preset", "smoke", "--results", str(res), "--data-dir", str(fake_hopper_data), "--no-progress",
+            "--threads", "1"]
+    subprocess.run(base, cwd=ROOT, check=True, capture_output=True)
+    cache = res / "Hopper" / "scratch" / "smoke" / "main"
+    before = sorted(p.name for p in cache.glob("ensemble_*"))
+    subprocess.run(base + ["--max-kl", "0.02"], cwd=ROOT, check=True, capture_output=True)
+    assert sorted(p.name for p in cache.glob("ensemble_*")) == before and len(before) == 3   # .pt, .json, .fit.json
+    a = json.loads((res / "Hopper" / "smoke" / "milo_seed0.json").read_text())
+    b = json.loads((res / "Hopper" / "smoke" / "max_kl0.02" / "milo_seed0.json").read_text())
+    assert a["ensemble_fit"] == b["ensemble_fit"] and b["config"]["npg"]["max_kl"] == 0.02
+    assert a["config"]["npg"]["max_kl"] != 0.02

@@ -45,7 +45,8 @@ def curve_matrix(runs: list, key: str = "return_mean"):
 
 def learning_curves(by_task: dict, milo_methods=("milo",), baselines=BASELINES, title_suffix: str = ""):
     """Figure 2: MILO's normalised return against iterations (mean and band of one std over seeds),
-    with the baselines' final levels as horizontal lines; one panel per task."""
+    with the baselines' final levels (mean over seeds) as horizontal lines; one panel per task, the
+    number of seeds in its title."""
     fig, axes = style.subplots(len(by_task), width=2.5, height=2.1, squeeze=False)
     for ax, (task, res) in zip(axes[0], by_task.items()):
         for m in milo_methods:
@@ -53,19 +54,25 @@ def learning_curves(by_task: dict, milo_methods=("milo",), baselines=BASELINES, 
                 continue
             its, y = curve_matrix(res[m])
             mu, sd = y.mean(0), y.std(0)
-            ax.plot(its, mu, color=style.color(m), label=f"{style.label(m)} ({len(y)} seeds)")
+            ax.plot(its, mu, color=style.color(m), label=style.label(m))
             ax.fill_between(its, mu - sd, mu + sd, color=style.color(m), alpha=0.2, lw=0)
         for m in baselines:
             if m in res:
                 sc = final_scores({m: res[m]})[m]
                 ax.axhline(sc.mean(), color=style.color(m), ls="--", lw=1.1, label=style.label(m))
         ax.axhline(1.0, color="k", ls=":", lw=0.8, label="expert")
-        ax.set_title(task + title_suffix)
+        n = len(res[milo_methods[0]]) if milo_methods[0] in res else 0
+        ax.set_title(f"{task}{title_suffix} ({n} seed{'s' if n != 1 else ''})")
         ax.set_xlabel("MILO iteration")
         ax.set_ylim(bottom=min(-0.05, ax.get_ylim()[0]))
     axes[0][0].set_ylabel("return / expert return")
-    axes[0][-1].legend(loc="center left", bbox_to_anchor=(1.0, 0.5))
-    fig.tight_layout()
+    handles, labels = {}, []
+    for ax in axes[0]:   # one legend for all panels, below them
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(lab, h)
+    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=min(len(handles), 3),
+               bbox_to_anchor=(0.5, 0.0))
+    fig.tight_layout(rect=(0, 0.08 + 0.06 * ((len(handles) - 1) // 3), 1, 1))
     return fig
 
 

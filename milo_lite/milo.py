@@ -135,6 +135,8 @@ class Milo:
         self.value.load_state_dict(state["value"])
         self.gen.set_state(state["generator"])
         self.iteration = int(state["iteration"])
+        if self.iteration > self.cfg.iterations:
+            raise ValueError(f"{path} is at iteration {self.iteration}, beyond this run's {self.cfg.iterations}")
         self.history = json.loads((self.out_dir / "history.json").read_text())["history"][: self.iteration]
         return True
 

@@ -73,6 +73,10 @@ class ReproConfig:
     """Real-simulator episodes per evaluation (reporting only)."""
 
 
+CPU_ITERATIONS = {"HalfCheetah": 200, "Walker2d": 200}
+"""MILO iterations of the cpu preset where not 100."""
+
+
 def config_for(task: str, preset: str | None = None) -> ReproConfig:
     p = get_preset(preset)
     spec = get_task(task)
@@ -81,9 +85,11 @@ def config_for(task: str, preset: str | None = None) -> ReproConfig:
         return replace(base, ensemble_hidden=(64, 64), ensemble_epochs=3, ensemble_lr=1e-3, iterations=3,
                        samples_per_iter=4_000, bc_epochs=20, eval_every=3,
                        valuedice=ValueDiceConfig(iterations=200))
-    if p == "cpu":   # one (task, seed) on one core of this 2-core machine: ensemble ~15 min, MILO ~3 min;
-        # a third of the paper's iterations, so the authors' code's KL bound 0.05 (the paper: 0.01)
-        return replace(base, ensemble_hidden=(512, 512), ensemble_epochs=15, ensemble_lr=1e-3, iterations=100,
+    if p == "cpu":   # one (task, seed) on one core of this 2-core machine: ensemble ~15 min, MILO ~3-8 min;
+        # a third (Hopper) or two thirds (HalfCheetah, Walker2d: their curves still rise at 100) of the
+        # paper's 300 iterations, so the authors' code's KL bound 0.05 (the paper: 0.01)
+        its = CPU_ITERATIONS.get(spec.name, 100)
+        return replace(base, ensemble_hidden=(512, 512), ensemble_epochs=15, ensemble_lr=1e-3, iterations=its,
                        samples_per_iter=20_000, npg=replace(base.npg, max_kl=0.05))
     return base
 
@@ -277,12 +283,18 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir
 
     if out_dir is not None:   # a checkpoint of another configuration or other data is not resumed
         out_dir = Path(out_dir)
-        run_key = {"data": json.loads(prep["key"]), "config": asdict(cfg), "use_penalty": use_penalty,
-                   "lambda_penalty": lam}
+        run_key = json.loads(json.dumps({"data": json.loads(prep["key"]), "config": asdict(cfg),
+                                         "use_penalty": use_penalty, "lambda_penalty": lam}))
         key_file = out_dir / "run_key.json"
-        if key_file.exists() and json.loads(key_file.read_text()) != json.loads(json.dumps(run_key)):
-            raise ValueError(f"{out_dir} holds a checkpoint of another configuration or other data; "
-                             f"delete it to start over")
+        if key_file.exists():
+            old = json.loads(key_file.read_text())
+            # only the iteration count may grow: the loop never reads it, so resuming a finished
+            # shorter run is the same as one longer run (tested)
+            n_old, n_new = old["config"].pop("iterations"), dict(run_key["config"]).pop("iterations")
+            same = old == {**run_key, "config": {k: v for k, v in run_key["config"].items() if k != "iterations"}}
+            if not same or n_old > n_new:
+                raise ValueError(f"{out_dir} holds a checkpoint of another configuration or other data "
+                                 f"(or of more iterations: {n_old} > {n_new}); delete it to start over")
         from .utils import write_json_atomic
         write_json_atomic(key_file, run_key)
     mcfg = MiloConfig(iterations=cfg.iterations, rollouts_per_iter=max(1, cfg.samples_per_iter // spec.horizon),
@@ -291,9 +303,12 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir
                       progress=progress, checkpoint_every=5)
     m = Milo(prep["ensemble"], prep["offline"], prep["expert"], pol, val, mcfg, terminated_fn=termination_fn(task),
              eval_fn=evaluate_cb, out_dir=out_dir, max_state_norm=1e3, bc_expert=prep["expert_bc"])
+    resumed = m.iteration
+    if resumed and m.history and "wall_s" in m.history[-1]:
+        t0 -= m.history[-1]["wall_s"]        # the curve's wall time continues across a resume
     hist = m.run()
     ev = evaluate(task, pol, cfg.eval_episodes)   # the last iterate, never the best one
-    return {"curve": hist, "final": ev, "policy": pol}
+    return {"curve": hist, "final": ev, "policy": pol, "resumed_from_iteration": resumed}
 
 
 def score(ret: float, expert: float, random: float) -> dict:
@@ -333,6 +348,7 @@ def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="
             "curve": res["curve"], "final": {**final, **score(final["return_mean"], r_exp, r_rand)},
             "expert_return": r_exp, "random_return": r_rand, "wall_s": time.time() - t0,
             "model_precision": str(resolve_precision("auto", device or "cpu")).replace("torch.", ""),
+            "resumed_from_iteration": res.get("resumed_from_iteration", 0),
             "policy": res["policy"]}
 
 

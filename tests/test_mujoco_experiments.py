@@ -164,3 +164,23 @@ def test_a_variant_reuses_the_seeds_ensemble(fake_hopper_data, tmp_path):
     b = json.loads((res / "Hopper" / "smoke" / "max_kl0.02" / "milo_seed0.json").read_text())
     assert a["ensemble_fit"] == b["ensemble_fit"] and b["config"]["npg"]["max_kl"] == 0.02
     assert a["config"]["npg"]["max_kl"] != 0.02
+
+
+def test_a_finished_run_extends_to_more_iterations_as_one_longer_run(fake_hopper_data, tmp_path):
+    """Raising only the iteration count resumes the finished run; the result equals a run that
+    had the longer budget from the start. Any other change of configuration is refused."""
+    from dataclasses import replace
+    cfg = mx.config_for("Hopper", "smoke")
+    short, long_ = replace(cfg, iterations=3), replace(cfg, iterations=6)
+    kw = dict(data_dir=fake_hopper_data, preset="smoke")
+    mx.run("Hopper", "milo", 0, cfg=short, scratch=tmp_path / "a", **kw)
+    extended = mx.run("Hopper", "milo", 0, cfg=long_, scratch=tmp_path / "a", **kw)
+    straight = mx.run("Hopper", "milo", 0, cfg=long_, scratch=tmp_path / "b", **kw)
+    assert extended["resumed_from_iteration"] == 3 and straight["resumed_from_iteration"] == 0
+    for k in ("curve", "final"):
+        assert json.dumps(strip_wall(extended[k])) == json.dumps(strip_wall(straight[k]))   # NaN-safe
+    assert [r["iteration"] for r in extended["curve"]] == list(range(1, 7))
+    with pytest.raises(ValueError, match="more iterations"):
+        mx.run("Hopper", "milo", 0, cfg=short, scratch=tmp_path / "a", **kw)
+    with pytest.raises(ValueError, match="another configuration"):
+        mx.run("Hopper", "milo", 0, cfg=replace(long_, bc_epochs=7, lambda_penalty=1.0), scratch=tmp_path / "a", **kw)

@@ -9,8 +9,9 @@ real-simulator return mean/std over the evaluation episodes, model MMD, mean pen
 time), the final score of the LAST iterate (raw and normalised), config, preset, command,
 versions; the final policy beside it as <method>_seed<K>.policy.pt (a state dict, loaded with
 weights_only=True by mujoco_experiments.load_result_policy). Checkpoints live in results/<task>/scratch/ (not committed): a killed run resumes.
-Variants (`--offline LEVEL`, `--n-expert N`, `--expert-trajectories N`, `--max-kl X`) go to a subfolder
-results/<task>/<preset>/<variant>/ (offline_random, expert_pairs2000, expert_traj1, max_kl0.01, ...).
+Variants (`--offline LEVEL`, `--n-expert N`, `--expert-trajectories N`, `--max-kl X`, `--lambda-penalty X`) go to
+a subfolder results/<task>/<preset>/<variant>/ (offline_random, expert_pairs2000, expert_traj1, max_kl0.01,
+lambda0.0025, ...).
 `summary` writes results/<task>/<preset>[/<variant>]/summary.json: per method the mean and std of the final
 normalised scores over the seeds found, with the paper's number beside ours where it gives one.
 """
@@ -44,7 +45,8 @@ def cmd_run(a) -> Path:
     preset = get_preset(a.preset)
     spec = get_task(a.task)
     seed_everything(a.seed)
-    cfg, variant = mx.variant_config(spec.name, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl)
+    cfg, variant = mx.variant_config(spec.name, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl,
+                                     a.lambda_penalty)
     out = result_folder(a, spec.name, preset, variant) / f"{a.method}_seed{a.seed}.json"
     scratch = Path(a.results) / spec.name / "scratch" / preset / variant
     t0 = time.time()
@@ -64,7 +66,8 @@ def cmd_run(a) -> Path:
 def cmd_summary(a) -> Path:
     preset = get_preset(a.preset)
     spec = get_task(a.task)
-    _, variant = mx.variant_config(spec.name, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl)
+    _, variant = mx.variant_config(spec.name, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl,
+                                     a.lambda_penalty)
     folder = result_folder(a, spec.name, preset, variant)
     rows = {}
     for m in mx.METHODS:
@@ -111,6 +114,9 @@ def main(argv=None):
                        help="whole expert trajectories instead of pairs; results go to <preset>/expert_traj<N>/")
         q.add_argument("--max-kl", type=float, default=None,
                        help="NPG's KL bound (default: the preset's); results go to <preset>/max_kl<X>/")
+        q.add_argument("--lambda-penalty", type=float, default=None,
+                       help="the penalty's weight in the cost (default: the paper's per task); "
+                            "results go to <preset>/lambda<X>/")
         q.add_argument("--results", default=str(ROOT / "results"))
         q.add_argument("--data-dir", default=str(ROOT / "data"))
     a = p.parse_args(argv)

@@ -102,9 +102,12 @@ PAPER_COVERAGE = {"Hopper": (0.95, 0.66, 0.42), "Walker2d": (0.72, 0.27, 0.23), 
 
 
 def variant_config(task: str, preset: str | None, offline: str = "main", n_expert: int | None = None,
-                   expert_trajectories: int = 0, max_kl: float | None = None) -> tuple:
+                   expert_trajectories: int = 0, max_kl: float | None = None,
+                   lambda_penalty: float | None = None) -> tuple:
     """The preset's config with one experiment's change, and the variant's folder name ('main' if none)."""
     cfg = config_for(task, preset)
+    if lambda_penalty is not None and not 0 <= lambda_penalty < 1:
+        raise ValueError(f"lambda_penalty must be in [0, 1), got {lambda_penalty}")
     if max_kl is not None and max_kl != cfg.npg.max_kl:
         if not max_kl > 0:
             raise ValueError(f"max_kl must be > 0, got {max_kl}")
@@ -124,8 +127,13 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
         parts.append(f"expert_traj{expert_trajectories}")
     if max_kl is not None and max_kl != config_for(task, preset).npg.max_kl:
         parts.append(f"max_kl{max_kl:g}")
+    if lambda_penalty is not None and lambda_penalty != PAPER_LAMBDA[get_task(task).name]:
+        parts.append(f"lambda{lambda_penalty:g}")
+    else:
+        lambda_penalty = None     # the paper's: the main run's config
     cfg = replace(cfg, offline=offline, n_expert=cfg.n_expert if n_expert is None else n_expert,
-                  expert_trajectories=expert_trajectories)
+                  expert_trajectories=expert_trajectories,
+                  lambda_penalty=cfg.lambda_penalty if lambda_penalty is None else float(lambda_penalty))
     return cfg, "_".join(parts) or "main"
 
 

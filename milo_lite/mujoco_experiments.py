@@ -105,7 +105,7 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
                    expert_trajectories: int = 0, max_kl: float | None = None,
                    lambda_penalty: float | None = None) -> tuple:
     """The preset's config with one experiment's change, and the variant's folder name ('main' if none)."""
-    cfg = config_for(task, preset)
+    cfg = base = config_for(task, preset)
     if lambda_penalty is not None and not 0 <= lambda_penalty < 1:
         raise ValueError(f"lambda_penalty must be in [0, 1), got {lambda_penalty}")
     if max_kl is not None and max_kl != cfg.npg.max_kl:
@@ -125,7 +125,7 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
         if expert_trajectories < 0:
             raise ValueError(f"expert_trajectories must be >= 0, got {expert_trajectories}")
         parts.append(f"expert_traj{expert_trajectories}")
-    if max_kl is not None and max_kl != config_for(task, preset).npg.max_kl:
+    if max_kl is not None and max_kl != base.npg.max_kl:
         parts.append(f"max_kl{max_kl:g}")
     if lambda_penalty is not None and lambda_penalty != PAPER_LAMBDA[get_task(task).name]:
         parts.append(f"lambda{lambda_penalty:g}")
@@ -147,6 +147,16 @@ def paper_score(task: str, method: str, variant: str = "main"):
     col = {"offline_b25": 1, "offline_random": 2}.get(variant)
     # (Hopper's second column is a 12% policy: our Hopper variants are offline_b50 and offline_random)
     return None if cov is None or col is None else cov[col]
+
+
+def penalty_weight(task: str, cfg: ReproConfig) -> float:
+    """The lambda of the cost (1 - lambda) f + lambda b: the config's, or the paper's for the task."""
+    return PAPER_LAMBDA[get_task(task).name] if cfg.lambda_penalty is None else cfg.lambda_penalty
+
+
+def policy_hidden(method: str, cfg: ReproConfig) -> tuple:
+    """Hidden sizes of a method's policy (ValueDICE keeps the original's larger actor)."""
+    return tuple(cfg.valuedice_hidden if method == "valuedice" else cfg.policy_hidden)
 
 
 def main_offline(task: str) -> str:
@@ -246,7 +256,7 @@ def new_policy(task: str, cfg: ReproConfig, seed: int, hidden=None) -> GaussianP
 
 def run_valuedice(prep: dict, cfg: ReproConfig, seed: int) -> dict:
     task = prep["task"]
-    pol = new_policy(task, cfg, seed, cfg.valuedice_hidden)
+    pol = new_policy(task, cfg, seed, policy_hidden("valuedice", cfg))
     g = torch.Generator().manual_seed(10_000 + seed)   # not the policy initialisation's stream
     # warm start as MILO's: one epoch of MSE BC on the offline data (the paper, Section 6.1)
     behaviour_cloning(pol, prep["offline"]["s"], prep["offline"]["a"], BCConfig(loss="mse", epochs=1), g)
@@ -280,7 +290,7 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir
     spec = get_task(task)
     pol = new_policy(task, cfg, seed)
     val = ValueFunction(spec.obs_dim, cfg.value_hidden, generator=torch.Generator().manual_seed(seed + 1))
-    lam = PAPER_LAMBDA[task] if cfg.lambda_penalty is None else cfg.lambda_penalty
+    lam = penalty_weight(task, cfg)
     t0 = time.time()
 
     def evaluate_cb(policy, it):   # reporting only: the loop never reads it
@@ -348,7 +358,7 @@ def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="
     pols = load_policies(spec.name, data_dir)["policies"]
     r_exp, r_rand = pols["expert"]["return_mean"], pols["random"]["return_mean"]
     final = res["final"]
-    lam = PAPER_LAMBDA[spec.name] if cfg.lambda_penalty is None else cfg.lambda_penalty
+    lam = penalty_weight(spec.name, cfg)
     return {"task": spec.name, "method": method, "seed": seed, "preset": preset, "config": asdict(cfg),
             "lambda_penalty": lam if method.startswith("milo") else None,
             "offline": prep["offline_level"], "n_offline": len(prep["offline"]["s"]),
@@ -370,9 +380,10 @@ def load_result_policy(result_file, result: dict | None = None) -> GaussianPolic
     """The final (last-iterate) policy stored beside ``result_file`` (weights_only=True, no pickle)."""
     result = result or json.loads(Path(result_file).read_text())
     cfg = result["config"]
-    hidden = cfg["valuedice_hidden"] if result["method"] == "valuedice" else cfg["policy_hidden"]
+    hidden = policy_hidden(result["method"], ReproConfig(policy_hidden=cfg["policy_hidden"],
+                                                         valuedice_hidden=cfg["valuedice_hidden"]))
     spec = get_task(result["task"])
-    pol = GaussianPolicy(spec.obs_dim, spec.act_dim, tuple(hidden))
+    pol = GaussianPolicy(spec.obs_dim, spec.act_dim, hidden)
     path = policy_file(result_file)
     if not path.exists():
         raise FileNotFoundError(f"policy {path} of result {result_file} not found")

@@ -31,11 +31,16 @@ def final_scores(results: dict, key: str = "normalized") -> dict:
     return {m: np.array([r["final"][key] for r in rs]) for m, rs in results.items()}
 
 
+def evaluated(curve: list, key: str = "return_mean") -> list:
+    """The rows of a MILO curve where the real simulator was run (the others hold NaN)."""
+    return [c for c in curve if c.get(key) == c.get(key)]
+
+
 def curve_matrix(runs: list, key: str = "return_mean"):
     """Iterations where every seed was evaluated, and (seeds, points) normalised returns."""
     its = None
     for r in runs:
-        got = {c["iteration"] for c in r["curve"] if c.get(key) == c.get(key)}   # drop NaN (no eval)
+        got = {c["iteration"] for c in evaluated(r["curve"], key)}
         its = got if its is None else its & got
     its = sorted(its)
     y = np.array([[next(c[key] for c in r["curve"] if c["iteration"] == i) / r["expert_return"] for i in its]

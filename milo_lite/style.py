@@ -18,6 +18,8 @@ METHOD_COLORS = {
     "bound": "#7f7f7f",
 }
 METHOD_COLORS["bc"] = METHOD_COLORS["bc_expert"]
+# groups of runs that are not one method (variants of one method side by side)
+GROUP_COLORS = ("#1f77b4", "#2ca02c", "#9467bd", "#e377c2", "#17becf", "#bcbd22")
 METHOD_LABELS = {
     "expert": "expert",
     "bc_expert": "BC (expert data)",

@@ -189,3 +189,30 @@ def test_a_finished_run_extends_to_more_iterations_as_one_longer_run(fake_hopper
         mx.run("Hopper", "milo", 0, cfg=short, scratch=tmp_path / "a", **kw)
     with pytest.raises(ValueError, match="another configuration"):
         mx.run("Hopper", "milo", 0, cfg=replace(long_, bc_epochs=7, lambda_penalty=1.0), scratch=tmp_path / "a", **kw)
+
+
+def test_model_exploitation_diagnostic_follows_the_simulator_and_each_member(fake_hopper_data, tmp_path):
+    res = tmp_path / "results"
+    base = ["--task", "Hopper", "--seed", "0", "--preset", "smoke", "--results", str(res), "--data-dir", str(fake_hopper_data)]
+    subprocess.run([sys.executable, "data_scripts/reproduce.py", "run", "--method", "milo", "--no-progress", "--threads", "1"]
+                   + base, cwd=ROOT, check=True, capture_output=True)
+    subprocess.run([sys.executable, "data_scripts/model_exploitation.py", "--resets", "2"] + base, cwd=ROOT, check=True,
+                   capture_output=True)
+    d = json.loads((res / "Hopper" / "smoke" / "diagnostics" / "milo_seed0.json").read_text())
+    pol = mx.load_result_policy(res / "Hopper" / "smoke" / "milo_seed0.json")
+    act = mx.mean_action_fn(pol, "Hopper")
+    env = envs.make("Hopper")
+    for r in d["resets"]:      # the real episode is the simulator's own, from the same reset
+        o, _ = env.reset(seed=r["reset_seed"])
+        n, done = 0, False
+        while not done:
+            o, _, term, trunc, _ = env.step(act(o))
+            n, done = n + 1, term or trunc
+        assert r["real_steps"] == n
+    first = d["first_reset"]
+    assert len(first["member_obs"]) == 4 and all(m[0] == first["real_obs"][0] for m in first["member_obs"])
+    # a member's model episode ends where the task's termination function first fires on it
+    term = envs.termination_fn("Hopper")
+    for m, steps in zip(first["member_obs"], d["resets"][0]["model_steps"]):
+        done = term(torch.as_tensor(m[1:], dtype=torch.float32)).tolist()
+        assert len(m) - 1 == steps and (steps == envs.get_task("Hopper").horizon or done.index(True) == steps - 1)

@@ -74,3 +74,21 @@ def test_glue_keys_and_figure_references_are_defined(nb):
         assert any(re.fullmatch(p, key) for p in patterns), f"{nb.name}: glue key {key!r} is used in the text but never glued"
     for ref in re.findall(r"\{numref\}`([^`]+)`", md):
         assert ref in figs, f"{nb.name}: {{numref}} `{ref}` names no figure of this notebook ({sorted(figs)})"
+
+
+def test_committed_result_files_carry_their_provenance():
+    """Every result file states the command, preset and versions that made it; MuJoCo run files
+    also their seed and wall time, and a summary names exactly the seed files beside it."""
+    import json
+
+    files = [f for f in (ROOT / "results").rglob("*.json") if "scratch" not in f.parts]
+    assert files
+    for f in files:
+        d = json.loads(f.read_text())
+        assert d["command"].startswith("python data_scripts/"), f
+        assert d["preset"] in ("smoke", "cpu", "paper") and d["versions"].get("torch"), f
+        if f.name == "summary.json":
+            for m, row in d["methods"].items():
+                assert sorted(row["files"]) == sorted(p.name for p in f.parent.glob(f"{m}_seed*.json")), (f, m)
+        elif "seed" in d:
+            assert isinstance(d["seed"], int) and d["wall_s"] > 0, f

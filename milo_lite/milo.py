@@ -46,6 +46,9 @@ class MiloConfig:
     """Model rollout length."""
     expert_start_fraction: float = 0.2
     """Share of start states drawn from the expert states (the rest from the offline states)."""
+    initial_start_fraction: float = 0.0
+    """Share drawn from ``initial_states`` (samples of the initial-state distribution, e.g. the
+    offline episodes' first states; the authors start 0.8 of their rollouts from resets)."""
     n_features: int = 512
     """Random Fourier features D."""
     bandwidth_quantile: float = 0.1
@@ -80,7 +83,7 @@ class Milo:
     def __init__(self, model, offline: dict, expert: dict, policy: GaussianPolicy,
                  value: ValueFunction, cfg: MiloConfig, terminated_fn=None, eval_fn=None,
                  out_dir=None, max_state_norm: float | None = None, cost_input_fn=None,
-                 bc_expert: dict | None = None):
+                 bc_expert: dict | None = None, initial_states=None):
         positive(cfg.iterations, "iterations")
         positive(cfg.rollouts_per_iter, "rollouts_per_iter")
         if not 0 <= cfg.lambda_penalty <= 1:
@@ -98,6 +101,14 @@ class Milo:
         self.bc_s = as_tensor(bc["s"], "BC expert states", ndim=2, dim=ds, device=dev)
         self.bc_a = as_tensor(bc["a"], "BC expert actions", ndim=2, dim=da, device=dev)
         same_length(bc_expert_states=self.bc_s, bc_expert_actions=self.bc_a)
+        if not 0 <= cfg.expert_start_fraction + cfg.initial_start_fraction <= 1:
+            raise ValueError("expert_start_fraction + initial_start_fraction must lie in [0, 1], got "
+                             f"{cfg.expert_start_fraction} + {cfg.initial_start_fraction}")
+        self.init_s = None
+        if cfg.initial_start_fraction > 0:
+            if initial_states is None:
+                raise ValueError("initial_start_fraction > 0 needs initial_states")
+            self.init_s = as_tensor(initial_states, "initial states", ndim=2, dim=ds, device=dev)
         if policy.obs_dim != ds or policy.act_dim != da:
             raise ValueError(f"policy is ({policy.obs_dim}, {policy.act_dim}), data is ({ds}, {da})")
         self.cfg, self.policy, self.value, self.eval_fn = cfg, policy, value, eval_fn
@@ -157,9 +168,14 @@ class Milo:
     # the loop ----------------------------------------------------------------------
     def start_states(self, n: int) -> torch.Tensor:
         n_e = int(round(self.cfg.expert_start_fraction * n))
+        n_i = int(round(self.cfg.initial_start_fraction * n))
         ie = torch.randint(len(self.exp_s), (n_e,), generator=self.gen).to(self.exp_s.device)
-        io = torch.randint(len(self.off_s), (n - n_e,), generator=self.gen).to(self.off_s.device)
-        return torch.cat([self.exp_s[ie], self.off_s[io]])
+        parts = [self.exp_s[ie]]
+        if n_i:       # (no draw at all when unused: earlier runs' random streams stay as they were)
+            ii = torch.randint(len(self.init_s), (n_i,), generator=self.gen).to(self.init_s.device)
+            parts.append(self.init_s[ii])
+        io = torch.randint(len(self.off_s), (n - n_e - n_i,), generator=self.gen).to(self.off_s.device)
+        return torch.cat(parts + [self.off_s[io]])
 
     def step(self) -> dict:
         cfg = self.cfg

@@ -68,6 +68,10 @@ class ReproConfig:
     valuedice: ValueDiceConfig = field(default_factory=ValueDiceConfig)
     valuedice_hidden: tuple = (256, 256)
     """ValueDICE's actor (the original's size; its policy class is the same Gaussian MLP)."""
+    initial_start_fraction: float = 0.0
+    """Share of MILO's model rollouts started from the offline episodes' first states (samples of
+    the reset distribution; the authors' code starts 0.8 from simulator resets); the rest from
+    the expert (0.2) and offline states."""
     eval_every: int = 10
     eval_episodes: int = 10
     """Real-simulator episodes per evaluation (reporting only)."""
@@ -103,7 +107,7 @@ PAPER_COVERAGE = {"Hopper": (0.95, 0.66, 0.42), "Walker2d": (0.72, 0.27, 0.23), 
 
 def variant_config(task: str, preset: str | None, offline: str = "main", n_expert: int | None = None,
                    expert_trajectories: int = 0, max_kl: float | None = None,
-                   lambda_penalty: float | None = None) -> tuple:
+                   lambda_penalty: float | None = None, reset_starts: float | None = None) -> tuple:
     """The preset's config with one experiment's change, and the variant's folder name ('main' if none)."""
     cfg = base = config_for(task, preset)
     if lambda_penalty is not None and not 0 <= lambda_penalty < 1:
@@ -127,6 +131,11 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
         parts.append(f"expert_traj{expert_trajectories}")
     if max_kl is not None and max_kl != base.npg.max_kl:
         parts.append(f"max_kl{max_kl:g}")
+    if reset_starts is not None and reset_starts != base.initial_start_fraction:
+        if not 0 <= reset_starts <= 1 - 0.2:
+            raise ValueError(f"reset_starts must lie in [0, 0.8] (0.2 start from expert states), got {reset_starts}")
+        cfg = replace(cfg, initial_start_fraction=float(reset_starts))
+        parts.append(f"reset_starts{reset_starts:g}")
     if lambda_penalty is not None and lambda_penalty != PAPER_LAMBDA[get_task(task).name]:
         parts.append(f"lambda{lambda_penalty:g}")
     else:
@@ -172,6 +181,8 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
     off = d[f"offline_{level}"]
     n = len(off["s"]) if cfg.n_offline is None else min(cfg.n_offline, len(off["s"]))
     offline = {k: torch.as_tensor(off[k][:n]) for k in ("s", "a", "s_next")}
+    first = [e.start for e in mujoco_data.episodes({k: off[k][:n] for k in ("terminated", "truncated")})]
+    offline["initial_s"] = offline["s"][first]      # the offline episodes' reset states
     pool = d["expert_pool"]
     rng = np.random.default_rng([seed, 7])
     if cfg.expert_trajectories > 0:
@@ -308,8 +319,12 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir
             old = json.loads(key_file.read_text())
             # only the iteration count may grow: the loop never reads it, so resuming a finished
             # shorter run is the same as one longer run (tested)
-            n_old, n_new = old["config"].pop("iterations"), dict(run_key["config"]).pop("iterations")
-            same = old == {**run_key, "config": {k: v for k, v in run_key["config"].items() if k != "iterations"}}
+            n_old, n_new = old["config"].pop("iterations"), run_key["config"]["iterations"]
+            # a field added to ReproConfig after the checkpoint was written counts as its default
+            defaults = json.loads(json.dumps(asdict(ReproConfig())))
+            new_cfg = {k: v for k, v in run_key["config"].items()
+                       if k != "iterations" and (k in old["config"] or v != defaults.get(k))}
+            same = old == {**run_key, "config": new_cfg}
             if not same or n_old > n_new:
                 raise ValueError(f"{out_dir} holds a checkpoint of another configuration or other data "
                                  f"(or of more iterations: {n_old} > {n_new}); delete it to start over")
@@ -318,9 +333,10 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir
     mcfg = MiloConfig(iterations=cfg.iterations, rollouts_per_iter=max(1, cfg.samples_per_iter // spec.horizon),
                       horizon=spec.horizon, lambda_penalty=lam, use_penalty=use_penalty, seed=10_000 + seed,
                       normalize_w=cfg.normalize_w, cost_clip=cfg.cost_clip, npg=cfg.npg, pg=cfg.pg,
-                      progress=progress, checkpoint_every=5)
+                      progress=progress, checkpoint_every=5, initial_start_fraction=cfg.initial_start_fraction)
     m = Milo(prep["ensemble"], prep["offline"], prep["expert"], pol, val, mcfg, terminated_fn=termination_fn(task),
-             eval_fn=evaluate_cb, out_dir=out_dir, max_state_norm=1e3, bc_expert=prep["expert_bc"])
+             eval_fn=evaluate_cb, out_dir=out_dir, max_state_norm=1e3, bc_expert=prep["expert_bc"],
+             initial_states=prep["offline"]["initial_s"])
     resumed = m.iteration
     if resumed and m.history and "wall_s" in m.history[-1]:
         t0 -= m.history[-1]["wall_s"]        # the curve's wall time continues across a resume

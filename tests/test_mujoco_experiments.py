@@ -216,3 +216,28 @@ def test_model_exploitation_diagnostic_follows_the_simulator_and_each_member(fak
     for m, steps in zip(first["member_obs"], d["resets"][0]["model_steps"]):
         done = term(torch.as_tensor(m[1:], dtype=torch.float32)).tolist()
         assert len(m) - 1 == steps and (steps == envs.get_task("Hopper").horizon or done.index(True) == steps - 1)
+
+
+def test_reset_starts_draw_from_the_offline_episodes_first_states(fake_hopper_data):
+    from milo_lite import mujoco_data
+    from milo_lite.milo import Milo, MiloConfig
+    cfg, v = mx.variant_config("Hopper", "smoke", reset_starts=0.8)
+    assert v == "reset_starts0.8" and cfg.initial_start_fraction == 0.8
+    with pytest.raises(ValueError, match="reset_starts"):
+        mx.variant_config("Hopper", "smoke", reset_starts=0.9)
+    prep = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data)
+    off = mujoco_data.load(fake_hopper_data / "Hopper" / "smoke" / "offline_behaviour_25", "Hopper")
+    firsts = off["s"][[e.start for e in mujoco_data.episodes(off)]]
+    assert np.array_equal(prep["offline"]["initial_s"].numpy(), firsts)
+    assert np.allclose(firsts[:, 0], 0)             # a reset's displacement is zero
+    mcfg = MiloConfig(iterations=1, rollouts_per_iter=50, horizon=5, initial_start_fraction=0.8, progress=False)
+    m = Milo(prep["ensemble"], prep["offline"], prep["expert"], mx.new_policy("Hopper", cfg, 0),
+             __import__("milo_lite.npg", fromlist=["ValueFunction"]).ValueFunction(12, (8,)), mcfg,
+             initial_states=prep["offline"]["initial_s"])
+    s0 = m.start_states(50).numpy()
+    is_first = (s0[:, None, :] == firsts[None]).all(-1).any(1)
+    is_expert = (s0[:, None, :] == prep["expert"]["s"].numpy()[None]).all(-1).any(1)
+    assert is_expert[:10].all() and is_first[10:].all()       # 10 expert starts, then 40 resets
+    with pytest.raises(ValueError, match="initial_states"):
+        Milo(prep["ensemble"], prep["offline"], prep["expert"], mx.new_policy("Hopper", cfg, 0),
+             __import__("milo_lite.npg", fromlist=["ValueFunction"]).ValueFunction(12, (8,)), mcfg)

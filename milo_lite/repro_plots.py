@@ -101,7 +101,7 @@ def variant_curves(panels: dict, colors=None):
         ax.set_title(title)
         ax.set_xlabel("MILO iteration")
         ax.set_ylim(bottom=min(-0.05, ax.get_ylim()[0]))
-        ax.legend(loc="lower right", fontsize=6.5)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.28), fontsize=6.5)   # below: curves stay visible
     axes[0][0].set_ylabel("return / expert return")
     fig.tight_layout()
     return fig

@@ -10,9 +10,9 @@ time), the final score of the LAST iterate (raw and normalised), config, preset,
 versions; the final policy beside it as <method>_seed<K>.policy.pt (a state dict, loaded with
 weights_only=True by mujoco_experiments.load_result_policy). Checkpoints live in results/<task>/scratch/ (not committed): a killed run resumes.
 Variants (`--offline LEVEL`, `--n-expert N`, `--expert-trajectories N`, `--max-kl X`, `--lambda-penalty X`,
-`--reset-starts X`) go to
-a subfolder results/<task>/<preset>/<variant>/ (offline_random, expert_pairs2000, expert_traj1, max_kl0.01,
-lambda0.0025, reset_starts0.8, ...).
+`--reset-starts X`, `--ensemble-epochs N`) go to a subfolder results/<task>/<preset>/<variant>/
+(offline_random, expert_pairs2000, expert_traj1, max_kl0.01, lambda0.0025, reset_starts0.8,
+ensemble_epochs40, ...).
 `summary` writes results/<task>/<preset>[/<variant>]/summary.json: per method the mean and std of the final
 normalised scores over the seeds found, with the paper's number beside ours where it gives one.
 """
@@ -47,7 +47,7 @@ def cmd_run(a) -> Path:
     spec = get_task(a.task)
     seed_everything(a.seed)
     cfg, variant = mx.variant_config(spec.name, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl,
-                                     a.lambda_penalty, a.reset_starts)
+                                     a.lambda_penalty, a.reset_starts, a.ensemble_epochs)
     out = result_folder(a, spec.name, preset, variant) / f"{a.method}_seed{a.seed}.json"
     scratch = Path(a.results) / spec.name / "scratch" / preset / variant
     t0 = time.time()
@@ -68,7 +68,7 @@ def cmd_summary(a) -> Path:
     preset = get_preset(a.preset)
     spec = get_task(a.task)
     _, variant = mx.variant_config(spec.name, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl,
-                                     a.lambda_penalty, a.reset_starts)
+                                     a.lambda_penalty, a.reset_starts, a.ensemble_epochs)
     folder = result_folder(a, spec.name, preset, variant)
     rows = {}
     for m in mx.METHODS:
@@ -121,6 +121,9 @@ def main(argv=None):
         q.add_argument("--reset-starts", type=float, default=None,
                        help="share of MILO's model rollouts started from the offline episodes' first states "
                             "(the authors: 0.8 from resets); results go to <preset>/reset_starts<X>/")
+        q.add_argument("--ensemble-epochs", type=int, default=None,
+                       help="passes over the offline data when fitting the ensemble (default: the preset's); "
+                            "results go to <preset>/ensemble_epochs<N>/")
         q.add_argument("--results", default=str(ROOT / "results"))
         q.add_argument("--data-dir", default=str(ROOT / "data"))
     a = p.parse_args(argv)

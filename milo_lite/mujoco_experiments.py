@@ -107,7 +107,8 @@ PAPER_COVERAGE = {"Hopper": (0.95, 0.66, 0.42), "Walker2d": (0.72, 0.27, 0.23), 
 
 def variant_config(task: str, preset: str | None, offline: str = "main", n_expert: int | None = None,
                    expert_trajectories: int = 0, max_kl: float | None = None,
-                   lambda_penalty: float | None = None, reset_starts: float | None = None) -> tuple:
+                   lambda_penalty: float | None = None, reset_starts: float | None = None,
+                   ensemble_epochs: int | None = None) -> tuple:
     """The preset's config with one experiment's change, and the variant's folder name ('main' if none)."""
     cfg = base = config_for(task, preset)
     if lambda_penalty is not None and not 0 <= lambda_penalty < 1:
@@ -136,6 +137,11 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
             raise ValueError(f"reset_starts must lie in [0, 0.8] (0.2 start from expert states), got {reset_starts}")
         cfg = replace(cfg, initial_start_fraction=float(reset_starts))
         parts.append(f"reset_starts{reset_starts:g}")
+    if ensemble_epochs is not None and ensemble_epochs != base.ensemble_epochs:
+        if ensemble_epochs < 1:
+            raise ValueError(f"ensemble_epochs must be >= 1, got {ensemble_epochs}")
+        cfg = replace(cfg, ensemble_epochs=int(ensemble_epochs))
+        parts.append(f"ensemble_epochs{ensemble_epochs}")
     if lambda_penalty is not None and lambda_penalty != PAPER_LAMBDA[get_task(task).name]:
         parts.append(f"lambda{lambda_penalty:g}")
     else:

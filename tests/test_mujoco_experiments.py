@@ -96,6 +96,11 @@ def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
     cfg, v = mx.variant_config("Hopper", "cpu", max_kl=0.01)
     assert v == "max_kl0.01" and cfg.npg.max_kl == 0.01
     assert mx.variant_config("Hopper", "cpu", max_kl=mx.config_for("Hopper", "cpu").npg.max_kl)[1] == "main"
+    cfg, v = mx.variant_config("Walker2d", "cpu", ensemble_epochs=40)
+    assert v == "ensemble_epochs40" and cfg.ensemble_epochs == 40
+    assert mx.variant_config("Walker2d", "cpu", ensemble_epochs=cfg.ensemble_epochs - 25)[1] == "main"
+    with pytest.raises(ValueError, match="ensemble_epochs"):
+        mx.variant_config("Walker2d", "cpu", ensemble_epochs=0)
     cfg, v = mx.variant_config("Walker2d", "cpu", lambda_penalty=1e-3)
     assert v == "lambda0.001" and cfg.lambda_penalty == 1e-3
     assert mx.variant_config("Walker2d", "cpu", lambda_penalty=1e-7) == mx.variant_config("Walker2d", "cpu")

@@ -36,6 +36,33 @@ from milo_lite.presets import PRESETS, get_preset  # noqa: E402
 from milo_lite.utils import atomic_torch_save, command_line, read_json, versions, write_json_atomic  # noqa: E402
 
 
+def add_variant_arguments(q) -> None:
+    """The options that make a variant (one experiment's change to the preset)."""
+    q.add_argument("--offline", default="main", choices=("main",) + mx.OFFLINE_LEVELS,
+                   help="offline dataset (Table 3's coverage experiment); results go to <preset>/offline_<level>/")
+    q.add_argument("--n-expert", type=int, default=None,
+                   help="expert (s, a) pairs (default: the task's); results go to <preset>/expert_pairs<N>/")
+    q.add_argument("--expert-trajectories", type=int, default=0,
+                   help="whole expert trajectories instead of pairs; results go to <preset>/expert_traj<N>/")
+    q.add_argument("--max-kl", type=float, default=None,
+                   help="NPG's KL bound (default: the preset's); results go to <preset>/max_kl<X>/")
+    q.add_argument("--lambda-penalty", type=float, default=None,
+                   help="the penalty's weight in the cost (default: the paper's per task); "
+                        "results go to <preset>/lambda<X>/")
+    q.add_argument("--reset-starts", type=float, default=None,
+                   help="share of MILO's model rollouts started from the offline episodes' first states "
+                        "(the authors: 0.8 from resets); results go to <preset>/reset_starts<X>/")
+    q.add_argument("--ensemble-epochs", type=int, default=None,
+                   help="passes over the offline data when fitting the ensemble (default: the preset's); "
+                        "results go to <preset>/ensemble_epochs<N>/")
+
+
+def variant_of(a, task: str, preset: str) -> tuple:
+    """(config, variant folder name) of parsed variant options."""
+    return mx.variant_config(task, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl,
+                             a.lambda_penalty, a.reset_starts, a.ensemble_epochs)
+
+
 def result_folder(a, task: str, preset: str, variant: str) -> Path:
     folder = Path(a.results) / task / preset
     return folder if variant == "main" else folder / variant
@@ -46,13 +73,12 @@ def cmd_run(a) -> Path:
     preset = get_preset(a.preset)
     spec = get_task(a.task)
     seed_everything(a.seed)
-    cfg, variant = mx.variant_config(spec.name, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl,
-                                     a.lambda_penalty, a.reset_starts, a.ensemble_epochs)
+    cfg, variant = variant_of(a, spec.name, preset)
     out = result_folder(a, spec.name, preset, variant) / f"{a.method}_seed{a.seed}.json"
     scratch = Path(a.results) / spec.name / "scratch" / preset / variant
     t0 = time.time()
     res = mx.run(spec.name, a.method, a.seed, preset, data_dir=a.data_dir, scratch=scratch, cfg=cfg,
-                 progress=not a.no_progress, ensemble_cache=scratch.parent / "main")
+                 progress=not a.no_progress, ensemble_cache=mx.ensemble_cache_dir(a.results, spec.name, preset))
     policy = res.pop("policy")
     res |= {"command": command_line(), "versions": versions(), "wall_s": time.time() - t0,
             "threads": a.threads}
@@ -67,8 +93,7 @@ def cmd_run(a) -> Path:
 def cmd_summary(a) -> Path:
     preset = get_preset(a.preset)
     spec = get_task(a.task)
-    _, variant = mx.variant_config(spec.name, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl,
-                                     a.lambda_penalty, a.reset_starts, a.ensemble_epochs)
+    _, variant = variant_of(a, spec.name, preset)
     folder = result_folder(a, spec.name, preset, variant)
     rows = {}
     for m in mx.METHODS:
@@ -107,23 +132,7 @@ def main(argv=None):
     s.add_argument("--task", required=True)
     for q in (r, s):
         q.add_argument("--preset", default=None, choices=PRESETS)
-        q.add_argument("--offline", default="main", choices=("main",) + mx.OFFLINE_LEVELS,
-                       help="offline dataset (Table 3's coverage experiment); results go to <preset>/offline_<level>/")
-        q.add_argument("--n-expert", type=int, default=None,
-                       help="expert (s, a) pairs (default: the task's); results go to <preset>/expert_pairs<N>/")
-        q.add_argument("--expert-trajectories", type=int, default=0,
-                       help="whole expert trajectories instead of pairs; results go to <preset>/expert_traj<N>/")
-        q.add_argument("--max-kl", type=float, default=None,
-                       help="NPG's KL bound (default: the preset's); results go to <preset>/max_kl<X>/")
-        q.add_argument("--lambda-penalty", type=float, default=None,
-                       help="the penalty's weight in the cost (default: the paper's per task); "
-                            "results go to <preset>/lambda<X>/")
-        q.add_argument("--reset-starts", type=float, default=None,
-                       help="share of MILO's model rollouts started from the offline episodes' first states "
-                            "(the authors: 0.8 from resets); results go to <preset>/reset_starts<X>/")
-        q.add_argument("--ensemble-epochs", type=int, default=None,
-                       help="passes over the offline data when fitting the ensemble (default: the preset's); "
-                            "results go to <preset>/ensemble_epochs<N>/")
+        add_variant_arguments(q)
         q.add_argument("--results", default=str(ROOT / "results"))
         q.add_argument("--data-dir", default=str(ROOT / "data"))
     a = p.parse_args(argv)

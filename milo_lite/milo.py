@@ -86,8 +86,7 @@ class Milo:
                  bc_expert: dict | None = None, initial_states=None):
         positive(cfg.iterations, "iterations")
         positive(cfg.rollouts_per_iter, "rollouts_per_iter")
-        if not 0 <= cfg.lambda_penalty <= 1:
-            raise ValueError(f"lambda_penalty must lie in [0, 1], got {cfg.lambda_penalty}")
+        mmd.check_lambda(cfg.lambda_penalty)
         ds, da = model.obs_dim, model.act_dim
         dev = model.device                # data, policy and critic live where the model lives
         self.off_s = as_tensor(offline["s"], "offline states", ndim=2, dim=ds, device=dev)

@@ -106,6 +106,13 @@ def mmd(phi_policy: torch.Tensor, phi_expert: torch.Tensor) -> float:
     return float(mean_embedding_gap(phi_policy, phi_expert).norm())
 
 
+def check_lambda(lam: float) -> float:
+    """The cost's weight lambda must lie in [0, 1] (1: the penalty alone)."""
+    if not 0 <= lam <= 1:
+        raise ValueError(f"lambda_penalty must lie in [0, 1], got {lam}")
+    return lam
+
+
 def milo_cost(f: torch.Tensor, b: torch.Tensor, lam: float, clip: str = "none") -> torch.Tensor:
     """c(s,a) = (1 - lambda) f(s,a) + lambda b(s,a) (paper, Appendix "Cost Function Details").
 
@@ -115,8 +122,7 @@ def milo_cost(f: torch.Tensor, b: torch.Tensor, lam: float, clip: str = "none") 
     for surviving in terminating tasks.  ``clip="none"`` is the paper's cost; with a
     unit-norm w and |phi| <= sqrt(2), |f| <= sqrt(2) already.
     """
-    if not 0 <= lam <= 1:
-        raise ValueError(f"lambda_penalty must lie in [0, 1], got {lam}")
+    check_lambda(lam)
     if clip == "authors":
         f = f.clamp(-1.0, 0.0)
     elif clip != "none":

@@ -20,6 +20,7 @@ from . import mujoco_data
 from .bc import BCConfig, behaviour_cloning
 from .envs import action_bounds, get_task, make, termination_fn
 from .milo import Milo, MiloConfig
+from .mmd import check_lambda
 from .models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ensemble, resolve_precision,
                      save_ensemble)
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
@@ -111,8 +112,8 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
                    ensemble_epochs: int | None = None) -> tuple:
     """The preset's config with one experiment's change, and the variant's folder name ('main' if none)."""
     cfg = base = config_for(task, preset)
-    if lambda_penalty is not None and not 0 <= lambda_penalty < 1:
-        raise ValueError(f"lambda_penalty must be in [0, 1), got {lambda_penalty}")
+    if lambda_penalty is not None:
+        check_lambda(lambda_penalty)     # before an ensemble fit, not after it
     if max_kl is not None and max_kl != cfg.npg.max_kl:
         if not max_kl > 0:
             raise ValueError(f"max_kl must be > 0, got {max_kl}")
@@ -169,9 +170,11 @@ def penalty_weight(task: str, cfg: ReproConfig) -> float:
     return PAPER_LAMBDA[get_task(task).name] if cfg.lambda_penalty is None else cfg.lambda_penalty
 
 
-def policy_hidden(method: str, cfg: ReproConfig) -> tuple:
-    """Hidden sizes of a method's policy (ValueDICE keeps the original's larger actor)."""
-    return tuple(cfg.valuedice_hidden if method == "valuedice" else cfg.policy_hidden)
+def policy_hidden(method: str, cfg) -> tuple:
+    """Hidden sizes of a method's policy (ValueDICE keeps the original's larger actor), from a
+    ReproConfig or its dict as stored in a result file."""
+    name = "valuedice_hidden" if method == "valuedice" else "policy_hidden"
+    return tuple(cfg[name] if isinstance(cfg, dict) else getattr(cfg, name))
 
 
 def main_offline(task: str) -> str:
@@ -234,22 +237,39 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
             "pool_return": float(np.mean(pool["meta"]["episode_returns"]))}
 
 
-def evaluate(task: str, policy: GaussianPolicy, n: int, seed: int = EVAL_SEED) -> dict:
-    """Mean-action returns of ``policy`` in the real simulator over n episodes (reporting only)."""
+def real_episodes(task: str, policy: GaussianPolicy, n: int, seed: int = EVAL_SEED, record: bool = False) -> dict:
+    """n real-simulator episodes (reset seeds seed, seed + 1, ...) of ``policy``'s mean action clipped
+    to the action box, stepped together.  Returns each episode's return and whether it terminated;
+    with ``record`` also its observations (T + 1, ds) and actions (T, da)."""
     spec = get_task(task)
     envs_ = [make(spec) for _ in range(n)]
     obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs_)])
-    ret, alive = np.zeros(n), np.ones(n, dtype=bool)
+    ret, alive, terminated = np.zeros(n), np.ones(n, dtype=bool), np.zeros(n, dtype=bool)
+    traj_obs, traj_act = [[o.copy()] for o in obs], [[] for _ in range(n)]
     dev = next(policy.parameters()).device
     while alive.any():
         with torch.no_grad():
             a = policy.mean(torch.as_tensor(obs, dtype=torch.float32, device=dev)).cpu().numpy()
         for i in np.flatnonzero(alive):
-            o, r, term, trunc, _ = envs_[i].step(np.clip(a[i], envs_[i].action_space.low, envs_[i].action_space.high))
+            a_i = np.clip(a[i], envs_[i].action_space.low, envs_[i].action_space.high)
+            o, r, term, trunc, _ = envs_[i].step(a_i)
             obs[i], ret[i] = o, ret[i] + r
-            alive[i] = not (term or trunc)
+            alive[i], terminated[i] = not (term or trunc), term
+            if record:
+                traj_obs[i].append(o)
+                traj_act[i].append(a_i)
     for e in envs_:
         e.close()
+    out = {"returns": ret, "terminated": terminated}
+    if record:
+        out["obs"] = [np.array(o, dtype=np.float32) for o in traj_obs]
+        out["actions"] = [np.array(a, dtype=np.float32).reshape(-1, spec.act_dim) for a in traj_act]
+    return out
+
+
+def evaluate(task: str, policy: GaussianPolicy, n: int, seed: int = EVAL_SEED) -> dict:
+    """Mean-action returns of ``policy`` in the real simulator over n episodes (reporting only)."""
+    ret = real_episodes(task, policy, n, seed)["returns"]
     return {"return_mean": float(ret.mean()), "return_std": float(ret.std()), "returns": ret.tolist()}
 
 
@@ -302,6 +322,18 @@ def run_bc(prep: dict, cfg: ReproConfig, seed: int, data: str) -> dict:
             "final": ev, "bc_losses": losses[-1:], "policy": pol}
 
 
+def resumable(old: dict, new: dict) -> bool:
+    """Whether a MILO checkpoint written under run key ``old`` may continue under ``new``: the same
+    data and configuration, except that the iteration count may grow (the loop never reads it, so
+    resuming a finished shorter run equals one longer run; tested) and that a ReproConfig field
+    added after ``old`` was written counts as its default."""
+    defaults = json.loads(json.dumps(asdict(ReproConfig())))
+    old_cfg, new_cfg = dict(old["config"]), dict(new["config"])
+    n_old, n_new = old_cfg.pop("iterations"), new_cfg.pop("iterations")
+    new_cfg = {k: v for k, v in new_cfg.items() if k in old_cfg or v != defaults.get(k)}
+    return n_old <= n_new and {**old, "config": old_cfg} == {**new, "config": new_cfg}
+
+
 def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir=None, progress: bool = False) -> dict:
     task = prep["task"]
     spec = get_task(task)
@@ -321,19 +353,9 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir
         run_key = json.loads(json.dumps({"data": json.loads(prep["key"]), "config": asdict(cfg),
                                          "use_penalty": use_penalty, "lambda_penalty": lam}))
         key_file = out_dir / "run_key.json"
-        if key_file.exists():
-            old = json.loads(key_file.read_text())
-            # only the iteration count may grow: the loop never reads it, so resuming a finished
-            # shorter run is the same as one longer run (tested)
-            n_old, n_new = old["config"].pop("iterations"), run_key["config"]["iterations"]
-            # a field added to ReproConfig after the checkpoint was written counts as its default
-            defaults = json.loads(json.dumps(asdict(ReproConfig())))
-            new_cfg = {k: v for k, v in run_key["config"].items()
-                       if k != "iterations" and (k in old["config"] or v != defaults.get(k))}
-            same = old == {**run_key, "config": new_cfg}
-            if not same or n_old > n_new:
-                raise ValueError(f"{out_dir} holds a checkpoint of another configuration or other data "
-                                 f"(or of more iterations: {n_old} > {n_new}); delete it to start over")
+        if key_file.exists() and not resumable(json.loads(key_file.read_text()), run_key):
+            raise ValueError(f"{out_dir} holds a checkpoint of another configuration, other data or more "
+                             f"iterations than {cfg.iterations}; delete it to start over")
         from .utils import write_json_atomic
         write_json_atomic(key_file, run_key)
     mcfg = MiloConfig(iterations=cfg.iterations, rollouts_per_iter=max(1, cfg.samples_per_iter // spec.horizon),
@@ -392,6 +414,12 @@ def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="
             "policy": res["policy"]}
 
 
+def ensemble_cache_dir(results, task: str, preset: str) -> Path:
+    """Where reproduce.py caches fitted ensembles of a task and preset, shared by every variant (the
+    cache is keyed by the data and the whole fit, so a variant only reuses a model it would fit)."""
+    return Path(results) / get_task(task).name / "scratch" / preset / "ensembles"
+
+
 def policy_file(result_file) -> Path:
     """Where reproduce.py keeps the final policy of a result file (a torch state dict)."""
     p = Path(result_file)
@@ -401,9 +429,7 @@ def policy_file(result_file) -> Path:
 def load_result_policy(result_file, result: dict | None = None) -> GaussianPolicy:
     """The final (last-iterate) policy stored beside ``result_file`` (weights_only=True, no pickle)."""
     result = result or json.loads(Path(result_file).read_text())
-    cfg = result["config"]
-    hidden = policy_hidden(result["method"], ReproConfig(policy_hidden=cfg["policy_hidden"],
-                                                         valuedice_hidden=cfg["valuedice_hidden"]))
+    hidden = policy_hidden(result["method"], result["config"])
     spec = get_task(result["task"])
     pol = GaussianPolicy(spec.obs_dim, spec.act_dim, hidden)
     path = policy_file(result_file)

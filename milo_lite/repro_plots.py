@@ -81,12 +81,11 @@ def learning_curves(by_task: dict, milo_methods=("milo",), baselines=BASELINES, 
     return fig
 
 
-def variant_curves(panels: dict, colors=None):
+def variant_curves(panels: dict):
     """Learning curves of several run groups per panel: {panel title: {legend label: [result dicts]}}
     (e.g. one task's MILO at two penalty weights and without the penalty); mean and a band of one
     std over the seeds of each group, the number of seeds in the legend."""
     fig, axes = style.subplots(len(panels), width=2.7, height=2.1, squeeze=False)
-    palette = colors or {}
     cyc = style.GROUP_COLORS
     for ax, (title, groups) in zip(axes[0], panels.items()):
         for k, (lab, runs) in enumerate(groups.items()):
@@ -94,7 +93,7 @@ def variant_curves(panels: dict, colors=None):
                 continue
             its, y = curve_matrix(runs)
             mu, sd = y.mean(0), y.std(0)
-            c = palette.get(lab, cyc[k % len(cyc)])
+            c = cyc[k % len(cyc)]
             ax.plot(its, mu, color=c, label=f"{lab} ({len(runs)})")
             ax.fill_between(its, mu - sd, mu + sd, color=c, alpha=0.18, lw=0)
         ax.axhline(1.0, color="k", ls=":", lw=0.8)

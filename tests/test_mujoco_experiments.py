@@ -5,6 +5,7 @@ import math
 import shutil
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -98,7 +99,7 @@ def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
     assert mx.variant_config("Hopper", "cpu", max_kl=mx.config_for("Hopper", "cpu").npg.max_kl)[1] == "main"
     cfg, v = mx.variant_config("Walker2d", "cpu", ensemble_epochs=40)
     assert v == "ensemble_epochs40" and cfg.ensemble_epochs == 40
-    assert mx.variant_config("Walker2d", "cpu", ensemble_epochs=cfg.ensemble_epochs - 25)[1] == "main"
+    assert mx.variant_config("Walker2d", "cpu", ensemble_epochs=mx.config_for("Walker2d", "cpu").ensemble_epochs)[1] == "main"
     with pytest.raises(ValueError, match="ensemble_epochs"):
         mx.variant_config("Walker2d", "cpu", ensemble_epochs=0)
     cfg, v = mx.variant_config("Walker2d", "cpu", lambda_penalty=1e-3)
@@ -166,7 +167,7 @@ def test_a_variant_reuses_the_seeds_ensemble(fake_hopper_data, tmp_path):
             "--preset", "smoke", "--results", str(res), "--data-dir", str(fake_hopper_data), "--no-progress",
             "--threads", "1"]
     subprocess.run(base, cwd=ROOT, check=True, capture_output=True)
-    cache = res / "Hopper" / "scratch" / "smoke" / "main"
+    cache = mx.ensemble_cache_dir(res, "Hopper", "smoke")
     before = sorted(p.name for p in cache.glob("ensemble_*"))
     subprocess.run(base + ["--max-kl", "0.02"], cwd=ROOT, check=True, capture_output=True)
     assert sorted(p.name for p in cache.glob("ensemble_*")) == before and len(before) == 3   # .pt, .json, .fit.json
@@ -194,6 +195,19 @@ def test_a_finished_run_extends_to_more_iterations_as_one_longer_run(fake_hopper
         mx.run("Hopper", "milo", 0, cfg=short, scratch=tmp_path / "a", **kw)
     with pytest.raises(ValueError, match="another configuration"):
         mx.run("Hopper", "milo", 0, cfg=replace(long_, bc_epochs=7, lambda_penalty=1.0), scratch=tmp_path / "a", **kw)
+
+
+def test_resumable_lets_only_the_iteration_count_grow_and_new_fields_keep_their_defaults():
+    from dataclasses import asdict
+    key = lambda cfg, **kw: json.loads(json.dumps({"data": {"n": 5}, "config": asdict(cfg), **kw}))
+    cfg = mx.config_for("Hopper", "cpu")
+    old = key(cfg)
+    assert mx.resumable(old, key(cfg)) and mx.resumable(old, key(replace(cfg, iterations=cfg.iterations + 1)))
+    assert not mx.resumable(old, key(replace(cfg, iterations=cfg.iterations - 1)))
+    assert not mx.resumable(old, key(replace(cfg, eval_every=3)))
+    assert not mx.resumable(old, {**key(cfg), "data": {"n": 6}})
+    del old["config"]["initial_start_fraction"]          # a checkpoint written before the field existed
+    assert mx.resumable(old, key(cfg)) and not mx.resumable(old, key(replace(cfg, initial_start_fraction=0.5)))
 
 
 def test_model_exploitation_diagnostic_follows_the_simulator_and_each_member(fake_hopper_data, tmp_path):

@@ -9,8 +9,10 @@ Writes under data/<task>/<preset>/ (not committed), each as NAME.npz + NAME.json
   offline_behaviour_25   ... of the ~25% policy
   offline_random         ... of uniform random actions
 Offline sizes: smoke 10 000 transitions, cpu and paper 1 000 000 (the paper's size).
-The arrays depend only on (task, policy, seed): rerun with the same seed, get the same bytes
-(each sidecar holds the sha256 of every array; loading checks it). Files already made from the
+The arrays depend only on (task, policy, seed): rerun with the same seed on the same machine, get
+the same bytes (each sidecar holds the sha256 of every array; loading checks it). Another CPU may
+round the policy's matrix products differently, and MuJoCo's contacts make that other trajectories:
+a result file's ensemble key records the digests of the data it was fitted on. Files already made from the
 same policy, seed and size are validated and kept (--no-reuse regenerates them).
 """
 from __future__ import annotations

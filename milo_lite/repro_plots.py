@@ -85,7 +85,9 @@ def variant_curves(panels: dict):
     """Learning curves of several run groups per panel: {panel title: {legend label: [result dicts]}}
     (e.g. one task's MILO at two penalty weights and without the penalty); mean and a band of one
     std over the seeds of each group, the number of seeds in the legend."""
-    fig, axes = style.subplots(len(panels), width=2.7, height=2.1, squeeze=False)
+    rows = max(len(g) for g in panels.values())
+    # the legend sits below the axes: the figure grows with it so the axes keep their height
+    fig, axes = style.subplots(len(panels), width=2.7, height=2.1 + 0.16 * rows, squeeze=False)
     cyc = style.GROUP_COLORS
     for ax, (title, groups) in zip(axes[0], panels.items()):
         for k, (lab, runs) in enumerate(groups.items()):
@@ -100,7 +102,7 @@ def variant_curves(panels: dict):
         ax.set_title(title)
         ax.set_xlabel("MILO iteration")
         ax.set_ylim(bottom=min(-0.05, ax.get_ylim()[0]))
-        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.28), fontsize=6.5)   # below: curves stay visible
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.4), fontsize=6.5)   # below the x label: curves stay visible
     axes[0][0].set_ylabel("return / expert return")
     fig.tight_layout()
     return fig

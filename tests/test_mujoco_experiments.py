@@ -80,8 +80,14 @@ def test_reproduce_run_is_bit_identical_on_rerun(method, fake_hopper_data, tmp_p
         assert len(r["curve"]) == r["config"]["iterations"]
         assert {"mmd", "mean_penalty", "return_mean", "wall_s"} <= set(r["curve"][-1])
     # the stored final policy is the one that earned the reported returns
+    # (with the run's thread count: a batched forward may round differently on more threads)
     pol = mx.load_result_policy(out)
-    again = mx.evaluate("Hopper", pol, r["config"]["eval_episodes"])
+    n_threads = torch.get_num_threads()
+    torch.set_num_threads(r["threads"])
+    try:
+        again = mx.evaluate("Hopper", pol, r["config"]["eval_episodes"])
+    finally:
+        torch.set_num_threads(n_threads)
     assert again["returns"] == f["returns"]
 
 

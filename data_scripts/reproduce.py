@@ -12,13 +12,15 @@ weights_only=True by mujoco_experiments.load_result_policy). Checkpoints live in
 Variants (`--offline LEVEL`, `--n-expert N`, `--expert-trajectories N`, `--max-kl X`, `--lambda-penalty X`,
 `--reset-starts X`, `--ensemble-epochs N`) go to a subfolder results/<task>/<preset>/<variant>/
 (offline_random, expert_pairs2000, expert_traj1, max_kl0.01, lambda0.0025, reset_starts0.8,
-ensemble_epochs40, ...).
+ensemble_epochs40, ...). `--tag NAME` files a rerun of the same configuration (on regenerated data, say)
+under <preset>[/<variant>]/<NAME>/, so that the command stored in each result names its own folder.
 `summary` writes results/<task>/<preset>[/<variant>]/summary.json: per method the mean and std of the final
 normalised scores over the seeds found, with the paper's number beside ours where it gives one.
 """
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 from pathlib import Path
@@ -65,7 +67,14 @@ def variant_of(a, task: str, preset: str) -> tuple:
 
 def result_folder(a, task: str, preset: str, variant: str) -> Path:
     folder = Path(a.results) / task / preset
-    return folder if variant == "main" else folder / variant
+    folder = folder if variant == "main" else folder / variant
+    return folder / a.tag if a.tag else folder
+
+
+def check_tag(tag: str | None) -> None:
+    if tag is not None and not re.fullmatch(r"[A-Za-z][A-Za-z0-9_.-]*", tag):
+        raise SystemExit(f"--tag must be a folder name of letters, digits, '_', '.', '-' starting with a letter, "
+                         f"got {tag!r}")
 
 
 def cmd_run(a) -> Path:
@@ -75,7 +84,7 @@ def cmd_run(a) -> Path:
     seed_everything(a.seed)
     cfg, variant = variant_of(a, spec.name, preset)
     out = result_folder(a, spec.name, preset, variant) / f"{a.method}_seed{a.seed}.json"
-    scratch = Path(a.results) / spec.name / "scratch" / preset / variant
+    scratch = Path(a.results) / spec.name / "scratch" / preset / variant / (a.tag or "")
     t0 = time.time()
     res = mx.run(spec.name, a.method, a.seed, preset, data_dir=a.data_dir, scratch=scratch, cfg=cfg,
                  progress=not a.no_progress, ensemble_cache=mx.ensemble_cache_dir(a.results, spec.name, preset))
@@ -135,7 +144,10 @@ def main(argv=None):
         add_variant_arguments(q)
         q.add_argument("--results", default=str(ROOT / "results"))
         q.add_argument("--data-dir", default=str(ROOT / "data"))
+        q.add_argument("--tag", default=None,
+                       help="a rerun of the same configuration: results go to <preset>[/<variant>]/<TAG>/")
     a = p.parse_args(argv)
+    check_tag(a.tag)
     return cmd_run(a) if a.cmd == "run" else cmd_summary(a)
 
 

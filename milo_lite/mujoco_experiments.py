@@ -437,3 +437,13 @@ def load_result_policy(result_file, result: dict | None = None) -> GaussianPolic
         raise FileNotFoundError(f"policy {path} of result {result_file} not found")
     pol.load_state_dict(torch.load(path, weights_only=True))
     return pol
+
+
+def reevaluate_result(result_file) -> dict:
+    """The stored final policy of ``result_file`` re-run as the run evaluated it: the same episodes
+    and reset seed, on the thread count the file records. On the machine that made the file, its
+    returns equal the file's ``final["returns"]``."""
+    from .utils import torch_threads
+    result = json.loads(Path(result_file).read_text())
+    with torch_threads(result.get("threads")):
+        return evaluate(result["task"], load_result_policy(result_file, result), result["config"]["eval_episodes"])

@@ -7,6 +7,7 @@ import platform
 import random
 import sys
 import tempfile
+from contextlib import contextmanager
 from importlib import metadata
 from pathlib import Path
 
@@ -60,6 +61,24 @@ def _to_builtin(x):
     if isinstance(x, np.generic):
         return x.item()
     return x
+
+
+@contextmanager
+def torch_threads(n: int | None):
+    """Run the block with torch on ``n`` intra-op threads (None: unchanged), then restore the count.
+
+    A batched forward may round differently on another thread count, so a run re-evaluated
+    bit for bit needs the count it ran with."""
+    import torch
+    before = torch.get_num_threads()
+    if n is not None:
+        if n < 1:
+            raise ValueError(f"thread count must be >= 1, got {n}")
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def write_json_atomic(path, data: dict) -> Path:

@@ -79,16 +79,11 @@ def test_reproduce_run_is_bit_identical_on_rerun(method, fake_hopper_data, tmp_p
     if method.startswith("milo"):
         assert len(r["curve"]) == r["config"]["iterations"]
         assert {"mmd", "mean_penalty", "return_mean", "wall_s"} <= set(r["curve"][-1])
-    # the stored final policy is the one that earned the reported returns
-    # (with the run's thread count: a batched forward may round differently on more threads)
-    pol = mx.load_result_policy(out)
+    # the stored final policy is the one that earned the reported returns, and the caller's
+    # thread count is left as it was
     n_threads = torch.get_num_threads()
-    torch.set_num_threads(r["threads"])
-    try:
-        again = mx.evaluate("Hopper", pol, r["config"]["eval_episodes"])
-    finally:
-        torch.set_num_threads(n_threads)
-    assert again["returns"] == f["returns"]
+    assert mx.reevaluate_result(out)["returns"] == f["returns"]
+    assert torch.get_num_threads() == n_threads
 
 
 def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
@@ -144,6 +139,20 @@ def test_summary_statistics(fake_hopper_data, tmp_path):
     sc = [json.loads((folder / f"bc_expert_seed{k}.json").read_text())["final"]["normalized"] for k in (0, 1)]
     assert s["seeds"] == [0, 1]
     assert s["normalized_mean"] == pytest.approx(np.mean(sc)) and s["normalized_std"] == pytest.approx(np.std(sc))
+    # a tagged rerun of seed 0 lands in its own folder, names it in its command, and has its own summary
+    tagged = [sys.executable, "data_scripts/reproduce.py", "run", "--task", "Hopper", "--method", "bc_expert", "--seed",
+              "0", "--preset", "smoke", "--results", str(res), "--data-dir", str(fake_hopper_data), "--no-progress",
+              "--threads", "1", "--tag", "rerun"]
+    subprocess.run(tagged, cwd=ROOT, check=True, capture_output=True)
+    again = json.loads((folder / "rerun" / "bc_expert_seed0.json").read_text())
+    assert "--tag rerun" in again["command"]
+    first = json.loads((folder / "bc_expert_seed0.json").read_text())
+    assert strip_wall({**again, "command": None}) == strip_wall({**first, "command": None})
+    subprocess.run([sys.executable, "data_scripts/reproduce.py", "summary", "--task", "Hopper", "--preset", "smoke",
+                    "--results", str(res), "--tag", "rerun"], cwd=ROOT, check=True, capture_output=True)
+    assert json.loads((folder / "rerun" / "summary.json").read_text())["methods"]["bc_expert"]["seeds"] == [0]
+    bad = subprocess.run(tagged[:-1] + ["../x"], cwd=ROOT, capture_output=True, text=True)
+    assert bad.returncode != 0 and "--tag" in bad.stderr
 
 
 def test_valuedice_imitates_on_a_static_task():

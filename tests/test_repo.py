@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from milo_lite import get_preset, seed_everything
-from milo_lite.utils import read_json, write_json_atomic
+from milo_lite.utils import read_json, torch_threads, write_json_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -52,6 +52,21 @@ def test_write_json_atomic_roundtrip_and_no_partial_file(tmp_path):
     assert os.listdir(tmp_path / "r") == ["x.json"]         # and no temporary file is left behind
     with pytest.raises(FileNotFoundError, match="does not exist"):
         read_json(tmp_path / "missing.json")
+
+
+def test_torch_threads_sets_and_restores_the_count():
+    import torch
+    before = torch.get_num_threads()
+    with torch_threads(1):
+        assert torch.get_num_threads() == 1
+    assert torch.get_num_threads() == before
+    with pytest.raises(RuntimeError), torch_threads(1):   # restored after an error in the block too
+        raise RuntimeError("boom")
+    assert torch.get_num_threads() == before
+    with torch_threads(None):
+        assert torch.get_num_threads() == before
+    with pytest.raises(ValueError, match="thread count"), torch_threads(0):
+        pass
 
 
 def _notebook_parts(nb):

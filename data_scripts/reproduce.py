@@ -57,6 +57,9 @@ def add_variant_arguments(q) -> None:
     q.add_argument("--ensemble-epochs", type=int, default=None,
                    help="passes over the offline data when fitting the ensemble (default: the preset's); "
                         "results go to <preset>/ensemble_epochs<N>/")
+    q.add_argument("--tag", default=None,
+                   help="not a variant but a rerun of one (e.g. on regenerated data): results go to "
+                        "<preset>[/<variant>]/<TAG>/")
 
 
 def variant_of(a, task: str, preset: str) -> tuple:
@@ -68,6 +71,7 @@ def variant_of(a, task: str, preset: str) -> tuple:
 def result_folder(a, task: str, preset: str, variant: str) -> Path:
     folder = Path(a.results) / task / preset
     folder = folder if variant == "main" else folder / variant
+    check_tag(a.tag)
     return folder / a.tag if a.tag else folder
 
 
@@ -144,10 +148,7 @@ def main(argv=None):
         add_variant_arguments(q)
         q.add_argument("--results", default=str(ROOT / "results"))
         q.add_argument("--data-dir", default=str(ROOT / "data"))
-        q.add_argument("--tag", default=None,
-                       help="a rerun of the same configuration: results go to <preset>[/<variant>]/<TAG>/")
     a = p.parse_args(argv)
-    check_tag(a.tag)
     return cmd_run(a) if a.cmd == "run" else cmd_summary(a)
 
 

@@ -443,7 +443,7 @@ def reevaluate_result(result_file) -> dict:
     """The stored final policy of ``result_file`` re-run as the run evaluated it: the same episodes
     and reset seed, on the thread count the file records. On the machine that made the file, its
     returns equal the file's ``final["returns"]``."""
-    from .utils import torch_threads
-    result = json.loads(Path(result_file).read_text())
+    from .utils import read_json, torch_threads
+    result = read_json(result_file)   # names the file if it is missing or damaged
     with torch_threads(result.get("threads")):
         return evaluate(result["task"], load_result_policy(result_file, result), result["config"]["eval_episodes"])

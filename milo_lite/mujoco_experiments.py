@@ -25,6 +25,7 @@ from .models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ens
                      save_ensemble)
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
 from .presets import get_preset
+from .utils import read_json, torch_threads, write_json_atomic
 from .valuedice import ValueDiceConfig, valuedice
 
 METHODS = ("milo", "milo_no_penalty", "bc_expert", "bc_offline_expert", "valuedice")
@@ -230,7 +231,6 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
                     "wall_s": time.time() - t0, "key": json.loads(key)}
         if path is not None:
             save_ensemble(ens, path)
-            from .utils import write_json_atomic
             write_json_atomic(path.with_suffix(".fit.json"), fit_info)
     return {"task": spec.name, "offline": offline, "offline_level": level, "expert": expert, "key": key,
             "expert_bc": expert_bc, "ensemble": ens, "fit": fit_info, "pool": pool,
@@ -356,7 +356,6 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir
         if key_file.exists() and not resumable(json.loads(key_file.read_text()), run_key):
             raise ValueError(f"{out_dir} holds a checkpoint of another configuration, other data or more "
                              f"iterations than {cfg.iterations}; delete it to start over")
-        from .utils import write_json_atomic
         write_json_atomic(key_file, run_key)
     mcfg = MiloConfig(iterations=cfg.iterations, rollouts_per_iter=max(1, cfg.samples_per_iter // spec.horizon),
                       horizon=spec.horizon, lambda_penalty=lam, use_penalty=use_penalty, seed=10_000 + seed,
@@ -428,7 +427,7 @@ def policy_file(result_file) -> Path:
 
 def load_result_policy(result_file, result: dict | None = None) -> GaussianPolicy:
     """The final (last-iterate) policy stored beside ``result_file`` (weights_only=True, no pickle)."""
-    result = result or json.loads(Path(result_file).read_text())
+    result = result or read_json(result_file)
     hidden = policy_hidden(result["method"], result["config"])
     spec = get_task(result["task"])
     pol = GaussianPolicy(spec.obs_dim, spec.act_dim, hidden)
@@ -443,7 +442,6 @@ def reevaluate_result(result_file) -> dict:
     """The stored final policy of ``result_file`` re-run as the run evaluated it: the same episodes
     and reset seed, on the thread count the file records. On the machine that made the file, its
     returns equal the file's ``final["returns"]``."""
-    from .utils import read_json, torch_threads
     result = read_json(result_file)   # names the file if it is missing or damaged
     with torch_threads(result.get("threads")):
         return evaluate(result["task"], load_result_policy(result_file, result), result["config"]["eval_episodes"])

@@ -57,10 +57,11 @@ def test_write_json_atomic_roundtrip_and_no_partial_file(tmp_path):
 def test_torch_threads_sets_and_restores_the_count():
     import torch
     before = torch.get_num_threads()
-    with torch_threads(1):
-        assert torch.get_num_threads() == 1
+    other = before + 1              # differs from the current count, so the check can fail
+    with torch_threads(other):
+        assert torch.get_num_threads() == other
     assert torch.get_num_threads() == before
-    with pytest.raises(RuntimeError), torch_threads(1):   # restored after an error in the block too
+    with pytest.raises(RuntimeError), torch_threads(other):   # restored after an error in the block too
         raise RuntimeError("boom")
     assert torch.get_num_threads() == before
     with torch_threads(None):

@@ -157,10 +157,10 @@ def test_npg_on_true_pendulum_is_within_10_percent_of_cem_planner():
     g = torch.Generator().manual_seed(0)
     env = Pendulum()
     pol = GaussianPolicy(2, 1, log_std_init=0.0, generator=g, features=PendulumFeatures())
-    val = ValueFunction(2, hidden=(64, 64), features=PendulumFeatures())
+    val = ValueFunction(2, hidden=(64, 64), features=PendulumFeatures(), generator=g)
     ncfg = NPGConfig(max_kl=0.02, bc_coef=0.0)
     pcfg = PGConfig(gamma=0.99, gae_lambda=0.95, value_epochs=5, value_lr=1e-3, value_batch=256)
-    for _ in range(120):
+    for _ in range(50):     # seeds 0-2 reach -167..-168 by 50 iterations (random policy: about -690)
         b = rollout(env, lambda s: pol.sample(s, g), env.reset(100, g), g)
         policy_update(pol, val, b, env.reward(b.s, b.a), ncfg, pcfg, generator=g)
     ge = torch.Generator().manual_seed(99)

@@ -232,7 +232,10 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
         if path is not None:
             save_ensemble(ens, path)
             write_json_atomic(path.with_suffix(".fit.json"), fit_info)
+    # the digests of both files this seed reads (BC and ValueDICE have no ensemble key to hold them)
+    data_sha256 = {"expert_pool": pool["meta"].get("sha256"), f"offline_{level}": off["meta"].get("sha256")}
     return {"task": spec.name, "offline": offline, "offline_level": level, "expert": expert, "key": key,
+            "data_sha256": data_sha256,
             "expert_bc": expert_bc, "ensemble": ens, "fit": fit_info, "pool": pool,
             "pool_return": float(np.mean(pool["meta"]["episode_returns"]))}
 
@@ -405,7 +408,7 @@ def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="
     return {"task": spec.name, "method": method, "seed": seed, "preset": preset, "config": asdict(cfg),
             "lambda_penalty": lam if method.startswith("milo") else None,
             "offline": prep["offline_level"], "n_offline": len(prep["offline"]["s"]),
-            "n_expert_pairs": len(prep["expert"]["s"]), "ensemble_fit": prep["fit"],
+            "n_expert_pairs": len(prep["expert"]["s"]), "data_sha256": prep["data_sha256"], "ensemble_fit": prep["fit"],
             "curve": res["curve"], "final": {**final, **score(final["return_mean"], r_exp, r_rand)},
             "expert_return": r_exp, "random_return": r_rand, "wall_s": time.time() - t0,
             "model_precision": str(resolve_precision("auto", device or "cpu")).replace("torch.", ""),

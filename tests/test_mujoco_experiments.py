@@ -73,6 +73,10 @@ def test_reproduce_run_is_bit_identical_on_rerun(method, fake_hopper_data, tmp_p
     assert strip_wall(runs[0]) == strip_wall(runs[1])
     r = runs[0]
     assert r["command"].startswith("python data_scripts/reproduce.py run") and r["versions"]["mujoco"]
+    # the data it read, by the digests in the files' own sidecars
+    for name in ("expert_pool", f"offline_{r['offline']}"):
+        side = json.loads((fake_hopper_data / "Hopper" / "smoke" / f"{name}.json").read_text())
+        assert r["data_sha256"][name] == side["sha256"]
     f = r["final"]
     assert len(f["returns"]) == 10 and f["return_mean"] == pytest.approx(np.mean(f["returns"]))
     assert f["normalized"] == pytest.approx(f["return_mean"] / r["expert_return"])

@@ -28,11 +28,11 @@ book: install
 	@echo "Book: _build/html/index.html"
 
 unit: install
-	$(PY) -m pytest tests -q
+	$(PY) -m pytest tests -q --durations=10
 
 # Every notebook executed in a fresh kernel; --nbval-lax checks that no cell fails.
 notebooks: install
-	$(PY) -m pytest --nbval-lax --nbval-current-env --nbval-cell-timeout=900 -p no:cacheprovider book -q
+	$(PY) -m pytest --nbval-lax --nbval-current-env --nbval-cell-timeout=900 -p no:cacheprovider book -q --durations=15
 
 # Structure check without execution, warnings as errors: a broken cross-reference,
 # missing file or bad toc fails here.

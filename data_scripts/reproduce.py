@@ -10,9 +10,9 @@ time), the final score of the LAST iterate (raw and normalised), config, preset,
 versions; the final policy beside it as <method>_seed<K>.policy.pt (a state dict, loaded with
 weights_only=True by mujoco_experiments.load_result_policy). Checkpoints live in results/<task>/scratch/ (not committed): a killed run resumes.
 Variants (`--offline LEVEL`, `--n-expert N`, `--expert-trajectories N`, `--max-kl X`, `--lambda-penalty X`,
-`--reset-starts X`, `--ensemble-epochs N`) go to a subfolder results/<task>/<preset>/<variant>/
+`--reset-starts X`, `--ensemble-epochs N`, `--iterations N`, `--samples-per-iter N`) go to a subfolder results/<task>/<preset>/<variant>/
 (offline_random, expert_pairs2000, expert_traj1, max_kl0.01, lambda0.0025, reset_starts0.8,
-ensemble_epochs40, ...). `--tag NAME` files a rerun of the same configuration (on regenerated data, say)
+ensemble_epochs40, ensemble_epochs40_iterations300_samples40000, ...). `--tag NAME` files a rerun of the same configuration (on regenerated data, say)
 under <preset>[/<variant>]/<NAME>/, so that the command stored in each result names its own folder.
 `summary` writes results/<task>/<preset>[/<variant>]/summary.json: per method the mean and std of the final
 normalised scores over the seeds found, with the paper's number beside ours where it gives one.
@@ -57,6 +57,10 @@ def add_variant_arguments(q) -> None:
     q.add_argument("--ensemble-epochs", type=int, default=None,
                    help="passes over the offline data when fitting the ensemble (default: the preset's); "
                         "results go to <preset>/ensemble_epochs<N>/")
+    q.add_argument("--iterations", type=int, default=None,
+                   help="MILO iterations, one NPG step each (default: the preset's); results go to <preset>/iterations<N>/")
+    q.add_argument("--samples-per-iter", type=int, default=None,
+                   help="model steps per MILO iteration (default: the preset's); results go to <preset>/samples<N>/")
     q.add_argument("--tag", default=None,
                    help="not a variant but a rerun of one (e.g. on regenerated data): results go to "
                         "<preset>[/<variant>]/<TAG>/")
@@ -65,7 +69,8 @@ def add_variant_arguments(q) -> None:
 def variant_of(a, task: str, preset: str) -> tuple:
     """(config, variant folder name) of parsed variant options."""
     return mx.variant_config(task, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl,
-                             a.lambda_penalty, a.reset_starts, a.ensemble_epochs)
+                             a.lambda_penalty, a.reset_starts, a.ensemble_epochs, a.iterations,
+                             a.samples_per_iter)
 
 
 def result_folder(a, task: str, preset: str, variant: str) -> Path:

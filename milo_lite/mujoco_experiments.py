@@ -110,7 +110,8 @@ PAPER_COVERAGE = {"Hopper": (0.95, 0.66, 0.42), "Walker2d": (0.72, 0.27, 0.23), 
 def variant_config(task: str, preset: str | None, offline: str = "main", n_expert: int | None = None,
                    expert_trajectories: int = 0, max_kl: float | None = None,
                    lambda_penalty: float | None = None, reset_starts: float | None = None,
-                   ensemble_epochs: int | None = None) -> tuple:
+                   ensemble_epochs: int | None = None, iterations: int | None = None,
+                   samples_per_iter: int | None = None) -> tuple:
     """The preset's config with one experiment's change, and the variant's folder name ('main' if none)."""
     cfg = base = config_for(task, preset)
     if lambda_penalty is not None:
@@ -144,6 +145,16 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
             raise ValueError(f"ensemble_epochs must be >= 1, got {ensemble_epochs}")
         cfg = replace(cfg, ensemble_epochs=int(ensemble_epochs))
         parts.append(f"ensemble_epochs{ensemble_epochs}")
+    if iterations is not None and iterations != base.iterations:
+        if iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {iterations}")
+        cfg = replace(cfg, iterations=int(iterations))
+        parts.append(f"iterations{iterations}")
+    if samples_per_iter is not None and samples_per_iter != base.samples_per_iter:
+        if samples_per_iter < 1:
+            raise ValueError(f"samples_per_iter must be >= 1, got {samples_per_iter}")
+        cfg = replace(cfg, samples_per_iter=int(samples_per_iter))
+        parts.append(f"samples{samples_per_iter}")
     if lambda_penalty is not None and lambda_penalty != PAPER_LAMBDA[get_task(task).name]:
         parts.append(f"lambda{lambda_penalty:g}")
     else:

@@ -107,6 +107,16 @@ def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
     assert mx.variant_config("Walker2d", "cpu", ensemble_epochs=mx.config_for("Walker2d", "cpu").ensemble_epochs)[1] == "main"
     with pytest.raises(ValueError, match="ensemble_epochs"):
         mx.variant_config("Walker2d", "cpu", ensemble_epochs=0)
+    cfg, v = mx.variant_config("Walker2d", "cpu", ensemble_epochs=40, iterations=300, samples_per_iter=40_000)
+    assert v == "ensemble_epochs40_iterations300_samples40000"
+    assert (cfg.ensemble_epochs, cfg.iterations, cfg.samples_per_iter) == (40, 300, 40_000)
+    base = mx.config_for("Walker2d", "cpu")
+    assert mx.variant_config("Walker2d", "cpu", iterations=base.iterations,
+                             samples_per_iter=base.samples_per_iter) == (base, "main")
+    with pytest.raises(ValueError, match="iterations"):
+        mx.variant_config("Walker2d", "cpu", iterations=0)
+    with pytest.raises(ValueError, match="samples_per_iter"):
+        mx.variant_config("Walker2d", "cpu", samples_per_iter=-5)
     cfg, v = mx.variant_config("Walker2d", "cpu", lambda_penalty=1e-3)
     assert v == "lambda0.001" and cfg.lambda_penalty == 1e-3
     assert mx.variant_config("Walker2d", "cpu", lambda_penalty=1e-7) == mx.variant_config("Walker2d", "cpu")

@@ -140,21 +140,15 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
             raise ValueError(f"reset_starts must lie in [0, 0.8] (0.2 start from expert states), got {reset_starts}")
         cfg = replace(cfg, initial_start_fraction=float(reset_starts))
         parts.append(f"reset_starts{reset_starts:g}")
-    if ensemble_epochs is not None and ensemble_epochs != base.ensemble_epochs:
-        if ensemble_epochs < 1:
-            raise ValueError(f"ensemble_epochs must be >= 1, got {ensemble_epochs}")
-        cfg = replace(cfg, ensemble_epochs=int(ensemble_epochs))
-        parts.append(f"ensemble_epochs{ensemble_epochs}")
-    if iterations is not None and iterations != base.iterations:
-        if iterations < 1:
-            raise ValueError(f"iterations must be >= 1, got {iterations}")
-        cfg = replace(cfg, iterations=int(iterations))
-        parts.append(f"iterations{iterations}")
-    if samples_per_iter is not None and samples_per_iter != base.samples_per_iter:
-        if samples_per_iter < 1:
-            raise ValueError(f"samples_per_iter must be >= 1, got {samples_per_iter}")
-        cfg = replace(cfg, samples_per_iter=int(samples_per_iter))
-        parts.append(f"samples{samples_per_iter}")
+    # the integer budgets: (config field, value asked, folder prefix)
+    for name, value, prefix in (("ensemble_epochs", ensemble_epochs, "ensemble_epochs"),
+                                ("iterations", iterations, "iterations"),
+                                ("samples_per_iter", samples_per_iter, "samples")):
+        if value is not None and value != getattr(base, name):
+            if value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+            cfg = replace(cfg, **{name: int(value)})
+            parts.append(f"{prefix}{value}")
     if lambda_penalty is not None and lambda_penalty != PAPER_LAMBDA[get_task(task).name]:
         parts.append(f"lambda{lambda_penalty:g}")
     else:

@@ -26,7 +26,8 @@ from torch import nn  # noqa: E402
 
 from milo_lite.milo import Milo, MiloConfig  # noqa: E402
 from milo_lite.models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, holdout_mse,  # noqa: E402
-                              make_optimizer, resolve_precision, train_step)
+                              MasterWeightAdamW, make_optimizer, resolve_precision, train_step,
+                              use_master_weights)
 from milo_lite.npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction  # noqa: E402
 from milo_lite.penalties import EnsembleDiscrepancy  # noqa: E402
 from milo_lite.rollouts import ModelEnv, rollout  # noqa: E402
@@ -92,10 +93,12 @@ def bench_training(rates: dict) -> list:
     g = torch.Generator().manual_seed(0)
     x = torch.randn(E, BATCH, DS + DA, generator=g)
     y = torch.randn(E, BATCH, DS, generator=g)
-    ours = DynamicsEnsemble(DS, DA, E, HIDDEN)
-    opt = make_optimizer(ours, 5e-5)
+    ours, ours32 = DynamicsEnsemble(DS, DA, E, HIDDEN), DynamicsEnsemble(DS, DA, E, HIDDEN)
     active = torch.ones(E, dtype=torch.bool)
     dtype = resolve_precision("auto", "cpu")
+    master = use_master_weights("auto", ours, dtype)        # what fit_ensemble does at this size
+    opt = MasterWeightAdamW(ours, 5e-5) if master else make_optimizer(ours, 5e-5)
+    opt32 = make_optimizer(ours32, 5e-5)
     members = reference_members()
     opts = [torch.optim.Adam(m.parameters(), lr=5e-5) for m in members]
 
@@ -106,44 +109,52 @@ def bench_training(rates: dict) -> list:
             loss.backward()
             o.step()
     t = interleaved({"ours": lambda: train_step(ours, opt, x, y, active, dtype),
-                     "ours32": lambda: train_step(ours, opt, x, y, active, torch.float32),
+                     "ours32": lambda: train_step(ours32, opt32, x, y, active, torch.float32),
                      "ref": ref_step})
     t_ours, t_ours32, t_ref = t["ours"], t["ours32"], t["ref"]
     rows = [{"name": "ensemble_training_throughput", "ours": E * BATCH / t_ours, "reference": E * BATCH / t_ref,
-             "ratio": t_ref / t_ours, "unit": "samples/s", "precision": str(dtype).replace("torch.", "")},
+             "ratio": t_ref / t_ours, "unit": "samples/s", "precision": str(dtype).replace("torch.", ""),
+             "master_weights": master},
             {"name": "ensemble_training_throughput_float32", "ours": E * BATCH / t_ours32,
              "reference": E * BATCH / t_ref, "ratio": t_ref / t_ours32, "unit": "samples/s",
              "precision": "float32", "note": "vectorisation alone, both sides in float32"}]
-    # roofline: FLOPs (forward + backward = 3x forward) and bytes (weights read in forward and
-    # backward, gradients written, AdamW reads param, grad, m, v and writes param, m, v)
+    # roofline: FLOPs (forward + backward = 3x forward) and bytes per weight the step must move
     sizes = [DS + DA, *HIDDEN, DS]
     macs = E * BATCH * sum(i * o for i, o in zip(sizes[:-1], sizes[1:]))
     flops = 3 * 2 * macs
     n_params = sum(p.numel() for p in ours.parameters())
-    w_bytes = 2 if dtype == torch.bfloat16 else 4
-    bytes_moved = n_params * (4 + 2 * w_bytes + 4 + 7 * 4)     # cast copy, 2 weight reads, grad, optimiser
+    if master:      # bf16 weight read in forward and backward, bf16 grad written; the update reads
+        per_weight = 2 * 2 + 2 + (2 + 3 * 4) + (3 * 4 + 2)  # grad, master, m, v, writes master, m, v, copy
+    elif dtype == torch.bfloat16:   # cast to bf16, 2 bf16 reads, fp32 grad, AdamW reads 4, writes 3 fp32
+        per_weight = 4 + 2 * 2 + 4 + 7 * 4
+    else:
+        per_weight = 2 * 4 + 4 + 7 * 4
+    bytes_moved = n_params * per_weight
     rate = rates["matmul_bfloat16_flops" if dtype == torch.bfloat16 else "matmul_float32_flops"]
     bound = max(flops / rate, bytes_moved / rates["copy_bytes_per_s"])
     bound32 = max(flops / rates["matmul_float32_flops"], n_params * (4 + 4 + 4 + 7 * 4) / rates["copy_bytes_per_s"])
     rows.append({"name": "ensemble_step_over_roofline", "ours": t_ours / bound, "reference": t_ref / bound32,
                  "ratio": t_ours / bound, "unit": "x bound", "bound_s": bound, "flops": flops,
-                 "bytes": bytes_moved, "step_s": t_ours,
+                 "bytes": bytes_moved, "bytes_per_weight": per_weight, "step_s": t_ours,
                  "note": "each side against the bound of its own precision"})
     return rows
 
 
-def bench_accuracy() -> dict:
-    """Holdout error of the default precision against float32 on the same data and seeds."""
+def bench_accuracy() -> list:
+    """Holdout error of the default precision, with and without master weights, against float32."""
     s, a, s2 = synthetic(25_000)
     tr, te = slice(0, 20_000), slice(20_000, None)     # same dynamics, unseen rows
     out = {}
-    for prec in ("float32", "auto"):
+    for key, prec, mw in (("float32", "float32", "off"), ("auto", "auto", "off"), ("master", "auto", "on")):
         m = DynamicsEnsemble(DS, DA, E, (256, 256), member_seeds=[0, 1, 2, 3])
-        fit_ensemble(m, s[tr], a[tr], s2[tr], EnsembleFitConfig(epochs=8, lr=1e-3, precision=prec, patience=100))
-        out[prec] = float(holdout_mse(m, s[te], a[te], s2[te]).mean())
-    return {"name": "holdout_mse_default_vs_float32", "ours": out["auto"], "reference": out["float32"],
-            "ratio": out["auto"] / out["float32"], "unit": "normalised MSE", "target": "ratio within 1 +- 0.02",
-            "precision": str(resolve_precision("auto", "cpu")).replace("torch.", "")}
+        fit_ensemble(m, s[tr], a[tr], s2[tr],
+                     EnsembleFitConfig(epochs=8, lr=1e-3, precision=prec, master_weights=mw, patience=100))
+        out[key] = float(holdout_mse(m, s[te], a[te], s2[te]).mean())
+    prec = str(resolve_precision("auto", "cpu")).replace("torch.", "")
+    return [{"name": name, "ours": out[key], "reference": out["float32"], "ratio": out[key] / out["float32"],
+             "unit": "normalised MSE", "target": "ratio within 1 +- 0.02", "precision": prec, "master_weights": mw}
+            for name, key, mw in (("holdout_mse_default_vs_float32", "auto", False),
+                                  ("holdout_mse_master_weights_vs_float32", "master", prec == "bfloat16"))]
 
 
 def fitted_ensemble():
@@ -244,7 +255,7 @@ def main(argv=None) -> int:
     t0 = time.time()
     rates = machine_rates()
     rows = bench_training(rates)
-    rows.append(bench_accuracy())
+    rows += bench_accuracy()
     ens, s, a = fitted_ensemble()
     rows += bench_rollouts(ens, s, a)
     rows.append(bench_milo_iteration(ens, s, a))

@@ -9,6 +9,7 @@ seed, so the ensemble trains exactly as E separate models would.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -180,6 +181,12 @@ class EnsembleFitConfig:
     """'std', or 'mad' (mean absolute deviation, the authors' code)."""
     precision: str = "auto"
     """Hidden layers in 'bfloat16' (default where matmuls are fast in it: CPU AMX, recent CUDA) or 'float32'."""
+    master_weights: str = "auto"
+    """bfloat16 training from bfloat16 working copies with float32 master weights and a compiled fused
+    AdamW (:class:`MasterWeightAdamW`): 'on', 'off' (autocast + torch's fused AdamW), or 'auto': on
+    on CPU when a hidden layer holds at least 2**22 weights (the paper's 4 x 1024 x 1024), where the
+    update's memory traffic dominates the step (measured: 20 -> 16 ms per step; no gain at 4 x 512
+    x 512) and repays the one-off compile (~10-40 s, then cached on disk)."""
     split_seed: int = 0
     """Seed of the holdout split."""
     progress: bool = False
@@ -211,7 +218,8 @@ def train_step(model: DynamicsEnsemble, opt, x: torch.Tensor, y: torch.Tensor, a
     The loss is the sum of the members' own mean losses, so each member's gradient
     is exactly its own; stopped members (``active`` False) get none.
     """
-    per_member = ((model(x, dtype) - y) ** 2).mean(dim=(1, 2))
+    pred = opt.forward(x) if isinstance(opt, MasterWeightAdamW) else model(x, dtype)
+    per_member = ((pred - y) ** 2).mean(dim=(1, 2))
     loss = (per_member * active).sum()
     opt.zero_grad(set_to_none=True)
     loss.backward()
@@ -225,6 +233,104 @@ def make_optimizer(model: nn.Module, lr: float, weight_decay: float = 0.0):
         return torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay, fused=True)
     except (RuntimeError, TypeError):
         return torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
+
+
+def adamw_update(master, grad16, m, v, work16, step_size, bc2_sqrt, decay, beta1: float, beta2: float,
+                 eps: float) -> None:
+    """One AdamW step in place: float32 master and moments from a bfloat16 gradient; rewrites the bfloat16 copy.
+
+    The arithmetic of ``torch.optim.AdamW``; ``step_size`` = lr / (1 - beta1^t),
+    ``bc2_sqrt`` = sqrt(1 - beta2^t), ``decay`` = 1 - lr * weight_decay (0-d tensors,
+    so a compiled version does not recompile as t grows).
+    """
+    g = grad16.float()
+    master.mul_(decay)
+    m.lerp_(g, 1 - beta1)
+    v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
+    master.sub_(m / (v.sqrt() / bc2_sqrt + eps) * step_size)
+    work16.copy_(master)
+
+
+def use_master_weights(setting: str, model: DynamicsEnsemble, dtype: torch.dtype) -> bool:
+    """Whether fit_ensemble trains with :class:`MasterWeightAdamW` (see EnsembleFitConfig.master_weights)."""
+    if setting not in ("auto", "on", "off"):
+        raise ValueError(f"master_weights must be 'auto', 'on' or 'off', got {setting!r}")
+    if dtype != torch.bfloat16 or setting == "off":
+        return False
+    largest = max(layer.weight.numel() for layer in model.layers[:-1])
+    return setting == "on" or (model.device.type == "cpu" and largest >= 2 ** 22)
+
+
+_FUSED_UPDATE = None
+
+
+def _fused_update():
+    """adamw_update compiled into one loop over memory (reads 14, writes 14 bytes per weight).
+
+    Where torch.compile cannot run (no C++ compiler, say) it warns once and runs eagerly."""
+    global _FUSED_UPDATE
+    if _FUSED_UPDATE is None:
+        fn = [torch.compile(adamw_update, fullgraph=True, dynamic=True)]
+
+        def update(*args):
+            try:
+                return fn[0](*args)
+            except Exception as e:      # compile errors surface at the first call
+                if fn[0] is adamw_update:
+                    raise
+                warnings.warn(f"torch.compile of the master-weight AdamW failed ({type(e).__name__}: {e}); "
+                              "running it eagerly (same arithmetic, three passes over memory)")
+                fn[0] = adamw_update
+                return adamw_update(*args)
+        _FUSED_UPDATE = update
+    return _FUSED_UPDATE
+
+
+class MasterWeightAdamW:
+    """AdamW for bfloat16 training of the hidden layers, with the model's float32 parameters as master weights.
+
+    The hidden layers run from bfloat16 working copies that are leaves of the graph, so
+    neither pass holds a cast and backward writes bfloat16 gradients; the update reads
+    them, updates the float32 master weights and moments and rewrites the working copies
+    in one compiled pass per tensor.  Autocast with torch's fused AdamW does the same
+    arithmetic in three passes (cast the weights, cast the gradients, update), which is
+    most of a step's memory traffic at the paper's sizes.  The output layer stays float32
+    (torch's fused AdamW).  ``compile=False`` runs the same update eagerly.
+    """
+
+    def __init__(self, model: DynamicsEnsemble, lr: float, weight_decay: float = 0.0, betas=(0.9, 0.999),
+                 eps: float = 1e-8, compile: bool = True):
+        self.model, self.lr, self.weight_decay, self.betas, self.eps, self.t = model, lr, weight_decay, betas, eps, 0
+        self.master = [p for layer in model.layers[:-1] for p in (layer.weight, layer.bias)]
+        self.work = [p.detach().to(torch.bfloat16).requires_grad_() for p in self.master]
+        self.m = [torch.zeros_like(p) for p in self.master]
+        self.v = [torch.zeros_like(p) for p in self.master]
+        self.out = make_optimizer(model.layers[-1], lr, weight_decay)
+        self.update = _fused_update() if compile else adamw_update
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """What ``model(x, torch.bfloat16)`` computes, from the working copies."""
+        x = x.to(torch.bfloat16)
+        for w, b in zip(self.work[0::2], self.work[1::2]):
+            x = torch.relu(torch.baddbmm(b, x, w))
+        return self.model.layers[-1](x.float())
+
+    def zero_grad(self, set_to_none: bool = True) -> None:
+        for w in self.work:
+            w.grad = None
+        self.out.zero_grad(set_to_none=True)
+
+    @torch.no_grad()
+    def step(self) -> None:
+        self.t += 1
+        (b1, b2), dev = self.betas, self.work[0].device
+        scalars = [torch.tensor(x, device=dev) for x in
+                   (self.lr / (1 - b1 ** self.t), math.sqrt(1 - b2 ** self.t), 1 - self.lr * self.weight_decay)]
+        for p, w, m, v in zip(self.master, self.work, self.m, self.v):
+            if w.grad is not None:      # 1-D views: one compiled kernel serves every shape
+                self.update(p.detach().view(-1), w.grad.view(-1), m.view(-1), v.view(-1), w.detach().view(-1),
+                            *scalars, b1, b2, self.eps)
+        self.out.step()
 
 
 def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig | None = None,
@@ -257,7 +363,10 @@ def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig |
     rows = torch.stack([train[torch.randint(n_tr, (n_tr,), generator=g).to(dev)] if cfg.bootstrap else train
                         for g in gens])                                     # (E, n_tr)
     dtype = resolve_precision(cfg.precision, dev)
-    opt = make_optimizer(model, cfg.lr, cfg.weight_decay)
+    if use_master_weights(cfg.master_weights, model, dtype):
+        opt = MasterWeightAdamW(model, cfg.lr, cfg.weight_decay)
+    else:
+        opt = make_optimizer(model, cfg.lr, cfg.weight_decay)
     best = [float("inf")] * E
     best_epoch = [0] * E
     snapshot = [[p[k].detach().clone() for p in model.parameters()] for k in range(E)]

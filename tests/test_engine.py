@@ -51,6 +51,81 @@ def test_best_snapshot_is_a_copy_not_an_alias():
     assert any(abs(l - b) > 1e-7 for l, b in zip(last, rep.best_holdout_mse)) or len(rep.history) == 40
 
 
+
+def test_master_weight_update_is_torch_adamw():
+    """adamw_update (eager and compiled) against torch.optim.AdamW on the same bfloat16 gradients."""
+    from milo_lite.models import adamw_update, _fused_update
+    g = torch.Generator().manual_seed(0)
+    w0 = torch.randn(3000, generator=g)
+    ref = torch.nn.Parameter(w0.clone())
+    opt = torch.optim.AdamW([ref], lr=1e-2, weight_decay=0.1, foreach=False)
+    lr, wd, (b1, b2), eps = 1e-2, 0.1, (0.9, 0.999), 1e-8
+    states = {name: [w0.clone(), torch.zeros(3000), torch.zeros(3000), w0.bfloat16()] for name in ("eager", "compiled")}
+    for t in range(1, 8):
+        grad16 = (torch.randn(3000, generator=g) * 10 ** torch.randint(-4, 2, (3000,), generator=g)).bfloat16()
+        ref.grad = grad16.float()
+        opt.step()
+        scalars = [torch.tensor(lr / (1 - b1 ** t)), torch.tensor(math.sqrt(1 - b2 ** t)), torch.tensor(1 - lr * wd)]
+        for name, fn in (("eager", adamw_update), ("compiled", _fused_update())):
+            master, m, v, work = states[name]
+            fn(master, grad16, m, v, work, *scalars, b1, b2, eps)
+            assert torch.allclose(master, ref.detach(), rtol=1e-5, atol=1e-7), (name, t)
+            assert torch.equal(work, master.bfloat16())
+
+
+@pytest.mark.parametrize("members", [1, 3])
+def test_master_weight_training_matches_autocast_training(members):
+    """Working copies + master weights compute what autocast + torch's fused AdamW compute."""
+    from milo_lite.models import MasterWeightAdamW, make_optimizer, train_step
+    x = torch.randn(members, 64, 4, generator=torch.Generator().manual_seed(1))
+    y = torch.randn(members, 64, 3, generator=torch.Generator().manual_seed(2))
+    active = torch.ones(members, dtype=torch.bool)
+    ref = DynamicsEnsemble(3, 1, members, hidden=(32, 32))
+    ours = copy.deepcopy(ref)
+    opt_ref, opt_ours = make_optimizer(ref, 1e-3, 0.01), MasterWeightAdamW(ours, 1e-3, 0.01)
+    for _ in range(6):
+        l_ref = train_step(ref, opt_ref, x, y, active, torch.bfloat16)
+        l_ours = train_step(ours, opt_ours, x, y, active, torch.bfloat16)
+        assert torch.allclose(l_ours, l_ref, rtol=1e-3)
+    for p, q in zip(ours.parameters(), ref.parameters()):
+        assert torch.allclose(p, q, atol=1e-5)
+    assert not torch.equal(ours.layers[1].weight, DynamicsEnsemble(3, 1, members, hidden=(32, 32)).layers[1].weight)
+
+
+
+def test_master_weight_update_falls_back_to_eager_when_compile_fails(monkeypatch):
+    import milo_lite.models as models
+
+    def no_compiler(fn, **kw):
+        def fail(*args):
+            raise RuntimeError("no C++ compiler")
+        return fail
+    monkeypatch.setattr(models, "_FUSED_UPDATE", None)
+    monkeypatch.setattr(torch, "compile", no_compiler)
+    update = models._fused_update()
+    args = lambda: (torch.ones(4), torch.full((4,), 0.5).bfloat16(), torch.zeros(4), torch.zeros(4),
+                    torch.ones(4).bfloat16(), torch.tensor(0.1), torch.tensor(0.1), torch.tensor(1.0), 0.9, 0.999, 1e-8)
+    got, want = args(), args()
+    with pytest.warns(UserWarning, match="no C\\+\\+ compiler"):
+        update(*got)
+    models.adamw_update(*want)
+    assert torch.equal(got[0], want[0]) and torch.equal(got[4], want[4]) and not torch.equal(got[0], torch.ones(4))
+
+def test_master_weight_setting():
+    from milo_lite.models import use_master_weights
+    small, big = DynamicsEnsemble(3, 1, 2, hidden=(16, 16)), DynamicsEnsemble(3, 1, 4, hidden=(1024, 1024))
+    assert not use_master_weights("auto", small, torch.bfloat16)
+    assert use_master_weights("auto", big, torch.bfloat16)          # the paper's size
+    assert not use_master_weights("auto", big, torch.float32)       # master weights only serve bfloat16
+    assert use_master_weights("on", small, torch.bfloat16) and not use_master_weights("off", big, torch.bfloat16)
+    with pytest.raises(ValueError, match="master_weights must be"):
+        use_master_weights("yes", small, torch.bfloat16)
+    s, a, s2 = toy_transitions()
+    reports = [fit_ensemble(DynamicsEnsemble(3, 1, 2, hidden=(32, 32)), s, a, s2,
+                            EnsembleFitConfig(epochs=5, batch_size=32, lr=3e-3, precision="bfloat16", master_weights=mw))
+               for mw in ("on", "off")]
+    assert np.allclose(reports[0].best_holdout_mse, reports[1].best_holdout_mse, rtol=0.02)
+
 def test_discrepancy_matches_pair_loop():
     preds = torch.randn(5, 50, 4, generator=torch.Generator().manual_seed(1))
     brute = torch.zeros(50)

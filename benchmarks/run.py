@@ -118,17 +118,19 @@ def bench_training(rates: dict) -> list:
             {"name": "ensemble_training_throughput_float32", "ours": E * BATCH / t_ours32,
              "reference": E * BATCH / t_ref, "ratio": t_ref / t_ours32, "unit": "samples/s",
              "precision": "float32", "note": "vectorisation alone, both sides in float32"}]
-    # roofline: FLOPs (forward + backward = 3x forward) and bytes per weight the step must move
+    # roofline: FLOPs (forward + backward = 3x forward) and the bytes per weight that any step with
+    # float32 master weights and AdamW moments must move: the weight read in forward and backward,
+    # the gradient written, then the update reads gradient, master, m, v and writes master, m, v
+    # (and, in bfloat16, the next working copy).  Autocast moves 46 in bfloat16 (two casts more);
+    # MasterWeightAdamW moves exactly these 34.
     sizes = [DS + DA, *HIDDEN, DS]
     macs = E * BATCH * sum(i * o for i, o in zip(sizes[:-1], sizes[1:]))
     flops = 3 * 2 * macs
     n_params = sum(p.numel() for p in ours.parameters())
-    if master:      # bf16 weight read in forward and backward, bf16 grad written; the update reads
-        per_weight = 2 * 2 + 2 + (2 + 3 * 4) + (3 * 4 + 2)  # grad, master, m, v, writes master, m, v, copy
-    elif dtype == torch.bfloat16:   # cast to bf16, 2 bf16 reads, fp32 grad, AdamW reads 4, writes 3 fp32
-        per_weight = 4 + 2 * 2 + 4 + 7 * 4
+    if dtype == torch.bfloat16:
+        per_weight = 2 * 2 + 2 + (2 + 3 * 4) + (3 * 4 + 2)
     else:
-        per_weight = 2 * 4 + 4 + 7 * 4
+        per_weight = 2 * 4 + 4 + (4 + 3 * 4) + 3 * 4
     bytes_moved = n_params * per_weight
     rate = rates["matmul_bfloat16_flops" if dtype == torch.bfloat16 else "matmul_float32_flops"]
     bound = max(flops / rate, bytes_moved / rates["copy_bytes_per_s"])
@@ -137,6 +139,26 @@ def bench_training(rates: dict) -> list:
                  "ratio": t_ours / bound, "unit": "x bound", "bound_s": bound, "flops": flops,
                  "bytes": bytes_moved, "bytes_per_weight": per_weight, "step_s": t_ours,
                  "note": "each side against the bound of its own precision"})
+    return rows
+
+
+def bench_master_weights() -> list:
+    """Step time with MasterWeightAdamW against autocast + fused AdamW, at the cpu preset's and the paper's width."""
+    if resolve_precision("auto", "cpu") != torch.bfloat16:
+        return []       # without fast bfloat16 matmuls the library trains in float32: nothing to compare
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(E, BATCH, DS + DA, generator=g)
+    y = torch.randn(E, BATCH, DS, generator=g)
+    active = torch.ones(E, dtype=torch.bool)
+    rows = []
+    for width in (512, 1024):
+        a, b = DynamicsEnsemble(DS, DA, E, (width, width)), DynamicsEnsemble(DS, DA, E, (width, width))
+        opt_a, opt_b = make_optimizer(a, 5e-5), MasterWeightAdamW(b, 5e-5)
+        t = interleaved({"autocast": lambda: train_step(a, opt_a, x, y, active, torch.bfloat16),
+                         "master": lambda: train_step(b, opt_b, x, y, active, torch.bfloat16)})
+        rows.append({"name": f"master_weights_step_{E}x{width}x{width}", "ours": t["master"],
+                     "reference": t["autocast"], "ratio": t["autocast"] / t["master"], "unit": "s per step",
+                     "note": "ours: MasterWeightAdamW; reference: autocast + fused AdamW; both bfloat16"})
     return rows
 
 
@@ -256,6 +278,7 @@ def main(argv=None) -> int:
     rates = machine_rates()
     rows = bench_training(rates)
     rows += bench_accuracy()
+    rows += bench_master_weights()
     ens, s, a = fitted_ensemble()
     rows += bench_rollouts(ens, s, a)
     rows.append(bench_milo_iteration(ens, s, a))

@@ -182,11 +182,12 @@ class EnsembleFitConfig:
     precision: str = "auto"
     """Hidden layers in 'bfloat16' (default where matmuls are fast in it: CPU AMX, recent CUDA) or 'float32'."""
     master_weights: str = "auto"
-    """bfloat16 training from bfloat16 working copies with float32 master weights and a compiled fused
-    AdamW (:class:`MasterWeightAdamW`): 'on', 'off' (autocast + torch's fused AdamW), or 'auto': on
-    on CPU when a hidden layer holds at least 2**22 weights (the paper's 4 x 1024 x 1024), where the
-    update's memory traffic dominates the step (measured: 20 -> 16 ms per step; no gain at 4 x 512
-    x 512) and repays the one-off compile (~10-40 s, then cached on disk)."""
+    """How bfloat16 training keeps its float32 master weights: 'on' (bfloat16 working copies and a
+    compiled one-pass AdamW, :class:`MasterWeightAdamW`), 'off' (autocast + torch's fused AdamW), or
+    'auto': on when training in bfloat16 on CPU and the largest hidden weight tensor (all members)
+    holds at least 2**22 weights (the paper's 4 x 1024 x 1024) and torch.compile works here. There the
+    update's memory traffic dominates the step (measured on this machine: 20 -> 16 ms per step; no gain
+    at 4 x 512 x 512) and repays the one-off compile (~10-40 s, then cached on disk)."""
     split_seed: int = 0
     """Seed of the holdout split."""
     progress: bool = False
@@ -218,7 +219,13 @@ def train_step(model: DynamicsEnsemble, opt, x: torch.Tensor, y: torch.Tensor, a
     The loss is the sum of the members' own mean losses, so each member's gradient
     is exactly its own; stopped members (``active`` False) get none.
     """
-    pred = opt.forward(x) if isinstance(opt, MasterWeightAdamW) else model(x, dtype)
+    if isinstance(opt, MasterWeightAdamW):
+        if opt.model is not model or dtype != torch.bfloat16:
+            raise ValueError("a MasterWeightAdamW trains its own model, in bfloat16 "
+                             f"(got another model or dtype={dtype})")
+        pred = opt.forward(x)
+    else:
+        pred = model(x, dtype)
     per_member = ((pred - y) ** 2).mean(dim=(1, 2))
     loss = (per_member * active).sum()
     opt.zero_grad(set_to_none=True)
@@ -255,35 +262,34 @@ def use_master_weights(setting: str, model: DynamicsEnsemble, dtype: torch.dtype
     """Whether fit_ensemble trains with :class:`MasterWeightAdamW` (see EnsembleFitConfig.master_weights)."""
     if setting not in ("auto", "on", "off"):
         raise ValueError(f"master_weights must be 'auto', 'on' or 'off', got {setting!r}")
-    if dtype != torch.bfloat16 or setting == "off":
+    largest = max((layer.weight.numel() for layer in model.layers[:-1]), default=0)
+    if dtype != torch.bfloat16 or setting == "off" or largest == 0:
         return False
-    largest = max(layer.weight.numel() for layer in model.layers[:-1])
-    return setting == "on" or (model.device.type == "cpu" and largest >= 2 ** 22)
+    if setting == "on":
+        return True
+    return model.device.type == "cpu" and largest >= 2 ** 22 and _fused_update() is not None
 
 
-_FUSED_UPDATE = None
+_FUSED_UPDATE = []      # [] not tried yet; [fn] compiled; [None] torch.compile cannot run here
 
 
 def _fused_update():
-    """adamw_update compiled into one loop over memory (reads 14, writes 14 bytes per weight).
+    """adamw_update compiled into one loop over memory (reads 14, writes 14 bytes per weight), or None.
 
-    Where torch.compile cannot run (no C++ compiler, say) it warns once and runs eagerly."""
-    global _FUSED_UPDATE
-    if _FUSED_UPDATE is None:
-        fn = [torch.compile(adamw_update, fullgraph=True, dynamic=True)]
-
-        def update(*args):
-            try:
-                return fn[0](*args)
-            except Exception as e:      # compile errors surface at the first call
-                if fn[0] is adamw_update:
-                    raise
-                warnings.warn(f"torch.compile of the master-weight AdamW failed ({type(e).__name__}: {e}); "
-                              "running it eagerly (same arithmetic, three passes over memory)")
-                fn[0] = adamw_update
-                return adamw_update(*args)
-        _FUSED_UPDATE = update
-    return _FUSED_UPDATE
+    Compiling is tried once, on a small probe, so that a missing C++ compiler (say) surfaces
+    here and not in the middle of a fit; then it warns once and returns None."""
+    if not _FUSED_UPDATE:
+        fn = torch.compile(adamw_update, fullgraph=True, dynamic=True)
+        probe = [torch.zeros(16), torch.zeros(16, dtype=torch.bfloat16), torch.zeros(16), torch.zeros(16),
+                 torch.zeros(16, dtype=torch.bfloat16), torch.tensor(0.1), torch.tensor(1.0), torch.tensor(1.0)]
+        try:
+            fn(*probe, 0.9, 0.999, 1e-8)
+        except Exception as e:      # inductor's failures have no common base class
+            warnings.warn(f"torch.compile of the master-weight AdamW failed ({type(e).__name__}: {e}); "
+                          "'auto' trains with autocast and torch's fused AdamW instead")
+            fn = None
+        _FUSED_UPDATE.append(fn)
+    return _FUSED_UPDATE[0]
 
 
 class MasterWeightAdamW:
@@ -295,7 +301,10 @@ class MasterWeightAdamW:
     in one compiled pass per tensor.  Autocast with torch's fused AdamW does the same
     arithmetic in three passes (cast the weights, cast the gradients, update), which is
     most of a step's memory traffic at the paper's sizes.  The output layer stays float32
-    (torch's fused AdamW).  ``compile=False`` runs the same update eagerly.
+    (torch's fused AdamW).  ``compile=False``, or a machine where torch.compile cannot run,
+    uses the same update eagerly (about ten elementwise passes: correct, but slower).
+    Build it after the last write to the model's parameters: the working copies are taken
+    once, here, and then only the update keeps them in step with the master weights.
     """
 
     def __init__(self, model: DynamicsEnsemble, lr: float, weight_decay: float = 0.0, betas=(0.9, 0.999),
@@ -306,7 +315,7 @@ class MasterWeightAdamW:
         self.m = [torch.zeros_like(p) for p in self.master]
         self.v = [torch.zeros_like(p) for p in self.master]
         self.out = make_optimizer(model.layers[-1], lr, weight_decay)
-        self.update = _fused_update() if compile else adamw_update
+        self.update = (_fused_update() if compile else None) or adamw_update
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """What ``model(x, torch.bfloat16)`` computes, from the working copies."""
@@ -323,7 +332,7 @@ class MasterWeightAdamW:
     @torch.no_grad()
     def step(self) -> None:
         self.t += 1
-        (b1, b2), dev = self.betas, self.work[0].device
+        (b1, b2), dev = self.betas, self.model.device
         scalars = [torch.tensor(x, device=dev) for x in
                    (self.lr / (1 - b1 ** self.t), math.sqrt(1 - b2 ** self.t), 1 - self.lr * self.weight_decay)]
         for p, w, m, v in zip(self.master, self.work, self.m, self.v):

@@ -22,7 +22,7 @@ from .envs import action_bounds, get_task, make, termination_fn
 from .milo import Milo, MiloConfig
 from .mmd import check_lambda
 from .models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ensemble, resolve_precision,
-                     save_ensemble)
+                     save_ensemble, use_master_weights)
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
 from .presets import get_preset
 from .utils import read_json, torch_threads, write_json_atomic
@@ -213,10 +213,17 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
     expert_bc = {"s": torch.as_tensor(pool["s"][bc_idx]), "a": torch.as_tensor(pool["a"][bc_idx])}
     ens, fit_info = None, None
     fit_cfg = EnsembleFitConfig(epochs=cfg.ensemble_epochs, lr=cfg.ensemble_lr, split_seed=seed)
+    fresh = DynamicsEnsemble(spec.obs_dim, spec.act_dim, cfg.ensemble_members, cfg.ensemble_hidden,
+                             member_seeds=[1000 * seed + k for k in range(cfg.ensemble_members)])
+    if device is not None:
+        fresh = fresh.to(device)
+    fit_key = asdict(fit_cfg)
+    if not use_master_weights(fit_cfg.master_weights, fresh, resolve_precision(fit_cfg.precision, fresh.device)):
+        del fit_key["master_weights"]     # trains as before the option existed: the same key as then
     # the cache is keyed by the data's digests and the whole fit: new data never meets an old model
     key = json.dumps({"task": spec.name, "level": level, "n": n, "seed": seed, "data_sha256": off["meta"].get("sha256"),
                       "members": cfg.ensemble_members, "hidden": list(cfg.ensemble_hidden),
-                      "fit": asdict(fit_cfg)}, sort_keys=True)
+                      "fit": fit_key}, sort_keys=True)
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"ensemble_{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
@@ -227,10 +234,7 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
         fit_info = json.loads(path.with_suffix(".fit.json").read_text())
     else:
         t0 = time.time()
-        ens = DynamicsEnsemble(spec.obs_dim, spec.act_dim, cfg.ensemble_members, cfg.ensemble_hidden,
-                               member_seeds=[1000 * seed + k for k in range(cfg.ensemble_members)])
-        if device is not None:
-            ens = ens.to(device)
+        ens = fresh
         rep = fit_ensemble(ens, offline["s"], offline["a"], offline["s_next"], replace(fit_cfg, progress=progress))
         fit_info = {"best_epoch": rep.best_epoch, "best_holdout_mse": rep.best_holdout_mse,
                     "wall_s": time.time() - t0, "key": json.loads(key)}

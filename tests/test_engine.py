@@ -61,6 +61,8 @@ def test_master_weight_update_is_torch_adamw():
     opt = torch.optim.AdamW([ref], lr=1e-2, weight_decay=0.1, foreach=False)
     lr, wd, (b1, b2), eps = 1e-2, 0.1, (0.9, 0.999), 1e-8
     states = {name: [w0.clone(), torch.zeros(3000), torch.zeros(3000), w0.bfloat16()] for name in ("eager", "compiled")}
+    if _fused_update() is None:
+        pytest.skip("torch.compile cannot run on this machine (the library falls back to autocast)")
     for t in range(1, 8):
         grad16 = (torch.randn(3000, generator=g) * 10 ** torch.randint(-4, 2, (3000,), generator=g)).bfloat16()
         ref.grad = grad16.float()
@@ -93,38 +95,51 @@ def test_master_weight_training_matches_autocast_training(members):
 
 
 
-def test_master_weight_update_falls_back_to_eager_when_compile_fails(monkeypatch):
+def test_a_failing_compile_falls_back_to_autocast(monkeypatch):
+    """Where torch.compile cannot run, 'auto' keeps autocast + fused AdamW and 'on' runs the update eagerly."""
     import milo_lite.models as models
 
     def no_compiler(fn, **kw):
         def fail(*args):
             raise RuntimeError("no C++ compiler")
         return fail
-    monkeypatch.setattr(models, "_FUSED_UPDATE", None)
+    monkeypatch.setattr(models, "_FUSED_UPDATE", [])
     monkeypatch.setattr(torch, "compile", no_compiler)
-    update = models._fused_update()
-    args = lambda: (torch.ones(4), torch.full((4,), 0.5).bfloat16(), torch.zeros(4), torch.zeros(4),
-                    torch.ones(4).bfloat16(), torch.tensor(0.1), torch.tensor(0.1), torch.tensor(1.0), 0.9, 0.999, 1e-8)
-    got, want = args(), args()
+    big = DynamicsEnsemble(3, 1, 4, hidden=(1024, 1024))
     with pytest.warns(UserWarning, match="no C\\+\\+ compiler"):
-        update(*got)
-    models.adamw_update(*want)
-    assert torch.equal(got[0], want[0]) and torch.equal(got[4], want[4]) and not torch.equal(got[0], torch.ones(4))
+        assert not models.use_master_weights("auto", big, torch.bfloat16)
+    assert models.use_master_weights("on", big, torch.bfloat16)
+    assert models.MasterWeightAdamW(big, 1e-3).update is models.adamw_update
+
 
 def test_master_weight_setting():
-    from milo_lite.models import use_master_weights
+    from milo_lite.models import MasterWeightAdamW, _fused_update, holdout_mse, train_step, use_master_weights
     small, big = DynamicsEnsemble(3, 1, 2, hidden=(16, 16)), DynamicsEnsemble(3, 1, 4, hidden=(1024, 1024))
     assert not use_master_weights("auto", small, torch.bfloat16)
-    assert use_master_weights("auto", big, torch.bfloat16)          # the paper's size
+    assert use_master_weights("auto", big, torch.bfloat16) == (_fused_update() is not None)   # the paper's size
     assert not use_master_weights("auto", big, torch.float32)       # master weights only serve bfloat16
     assert use_master_weights("on", small, torch.bfloat16) and not use_master_weights("off", big, torch.bfloat16)
+    assert not use_master_weights("on", DynamicsEnsemble(3, 1, 2, hidden=()), torch.bfloat16)   # no hidden layer
     with pytest.raises(ValueError, match="master_weights must be"):
         use_master_weights("yes", small, torch.bfloat16)
+    with pytest.raises(ValueError, match="trains its own model, in bfloat16"):
+        train_step(small, MasterWeightAdamW(small, 1e-3), torch.zeros(2, 4, 4), torch.zeros(2, 4, 3),
+                   torch.ones(2, dtype=torch.bool), torch.float32)
+    # a whole fit with and without, members stopping early (patience 1) and the best snapshots restored
     s, a, s2 = toy_transitions()
-    reports = [fit_ensemble(DynamicsEnsemble(3, 1, 2, hidden=(32, 32)), s, a, s2,
-                            EnsembleFitConfig(epochs=5, batch_size=32, lr=3e-3, precision="bfloat16", master_weights=mw))
-               for mw in ("on", "off")]
-    assert np.allclose(reports[0].best_holdout_mse, reports[1].best_holdout_mse, rtol=0.02)
+    models, reports = [], []
+    for mw in ("on", "off"):
+        models.append(DynamicsEnsemble(3, 1, 2, hidden=(32, 32)))
+        reports.append(fit_ensemble(models[-1], s, a, s2, EnsembleFitConfig(
+            epochs=30, batch_size=32, lr=3e-2, patience=1, precision="bfloat16", master_weights=mw)))
+    assert all(len(r.history) < 30 for r in reports)     # the members did stop
+    assert reports[0].best_epoch == reports[1].best_epoch
+    assert np.allclose(reports[0].best_holdout_mse, reports[1].best_holdout_mse, rtol=1e-3)
+    for p, q in zip(models[0].parameters(), models[1].parameters()):
+        assert torch.allclose(p, q, atol=1e-4)
+    hold = torch.randperm(len(s), generator=torch.Generator().manual_seed(0))[:round(0.1 * len(s))]
+    assert np.allclose(holdout_mse(models[0], s[hold], a[hold], s2[hold]), reports[0].best_holdout_mse, rtol=1e-5)
+
 
 def test_discrepancy_matches_pair_loop():
     preds = torch.randn(5, 50, 4, generator=torch.Generator().manual_seed(1))

@@ -204,6 +204,8 @@ def test_a_variant_reuses_the_seeds_ensemble(fake_hopper_data, tmp_path):
     b = json.loads((res / "Hopper" / "smoke" / "max_kl0.02" / "milo_seed0.json").read_text())
     assert a["ensemble_fit"] == b["ensemble_fit"] and b["config"]["npg"]["max_kl"] == 0.02
     assert a["config"]["npg"]["max_kl"] != 0.02
+    # a fit that trains as before EnsembleFitConfig.master_weights existed keeps the key it had then
+    assert "master_weights" not in a["ensemble_fit"]["key"]["fit"] and "epochs" in a["ensemble_fit"]["key"]["fit"]
 
 
 def test_a_finished_run_extends_to_more_iterations_as_one_longer_run(fake_hopper_data, tmp_path):

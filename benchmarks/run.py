@@ -26,8 +26,8 @@ from torch import nn  # noqa: E402
 
 from milo_lite.milo import Milo, MiloConfig  # noqa: E402
 from milo_lite.models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, holdout_mse,  # noqa: E402
-                              MasterWeightAdamW, make_optimizer, resolve_precision, train_step,
-                              use_master_weights)
+                              MasterWeightAdamW, ensemble_optimizer, make_optimizer, resolve_precision,
+                              train_step)
 from milo_lite.npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction  # noqa: E402
 from milo_lite.penalties import EnsembleDiscrepancy  # noqa: E402
 from milo_lite.rollouts import ModelEnv, rollout  # noqa: E402
@@ -89,15 +89,19 @@ def reference_members():
                           nn.Linear(HIDDEN[1], DS)) for _ in range(E)]
 
 
-def bench_training(rates: dict) -> list:
+def training_batch():
+    """One minibatch per member, x (E, BATCH, in) and y (E, BATCH, ds), all members active."""
     g = torch.Generator().manual_seed(0)
-    x = torch.randn(E, BATCH, DS + DA, generator=g)
-    y = torch.randn(E, BATCH, DS, generator=g)
+    return (torch.randn(E, BATCH, DS + DA, generator=g), torch.randn(E, BATCH, DS, generator=g),
+            torch.ones(E, dtype=torch.bool))
+
+
+def bench_training(rates: dict) -> list:
+    x, y, active = training_batch()
     ours, ours32 = DynamicsEnsemble(DS, DA, E, HIDDEN), DynamicsEnsemble(DS, DA, E, HIDDEN)
-    active = torch.ones(E, dtype=torch.bool)
     dtype = resolve_precision("auto", "cpu")
-    master = use_master_weights("auto", ours, dtype)        # what fit_ensemble does at this size
-    opt = MasterWeightAdamW(ours, 5e-5) if master else make_optimizer(ours, 5e-5)
+    opt = ensemble_optimizer(ours, 5e-5, 0.0, dtype)        # what fit_ensemble uses at this size
+    master = isinstance(opt, MasterWeightAdamW)
     opt32 = make_optimizer(ours32, 5e-5)
     members = reference_members()
     opts = [torch.optim.Adam(m.parameters(), lr=5e-5) for m in members]
@@ -127,14 +131,12 @@ def bench_training(rates: dict) -> list:
     macs = E * BATCH * sum(i * o for i, o in zip(sizes[:-1], sizes[1:]))
     flops = 3 * 2 * macs
     n_params = sum(p.numel() for p in ours.parameters())
-    if dtype == torch.bfloat16:
-        per_weight = 2 * 2 + 2 + (2 + 3 * 4) + (3 * 4 + 2)
-    else:
-        per_weight = 2 * 4 + 4 + (4 + 3 * 4) + 3 * 4
+    per_weight32 = 2 * 4 + 4 + (4 + 3 * 4) + 3 * 4
+    per_weight = 2 * 2 + 2 + (2 + 3 * 4) + (3 * 4 + 2) if dtype == torch.bfloat16 else per_weight32
     bytes_moved = n_params * per_weight
     rate = rates["matmul_bfloat16_flops" if dtype == torch.bfloat16 else "matmul_float32_flops"]
     bound = max(flops / rate, bytes_moved / rates["copy_bytes_per_s"])
-    bound32 = max(flops / rates["matmul_float32_flops"], n_params * (4 + 4 + 4 + 7 * 4) / rates["copy_bytes_per_s"])
+    bound32 = max(flops / rates["matmul_float32_flops"], n_params * per_weight32 / rates["copy_bytes_per_s"])
     rows.append({"name": "ensemble_step_over_roofline", "ours": t_ours / bound, "reference": t_ref / bound32,
                  "ratio": t_ours / bound, "unit": "x bound", "bound_s": bound, "flops": flops,
                  "bytes": bytes_moved, "bytes_per_weight": per_weight, "step_s": t_ours,
@@ -146,10 +148,7 @@ def bench_master_weights() -> list:
     """Step time with MasterWeightAdamW against autocast + fused AdamW, at the cpu preset's and the paper's width."""
     if resolve_precision("auto", "cpu") != torch.bfloat16:
         return []       # without fast bfloat16 matmuls the library trains in float32: nothing to compare
-    g = torch.Generator().manual_seed(0)
-    x = torch.randn(E, BATCH, DS + DA, generator=g)
-    y = torch.randn(E, BATCH, DS, generator=g)
-    active = torch.ones(E, dtype=torch.bool)
+    x, y, active = training_batch()
     rows = []
     for width in (512, 1024):
         a, b = DynamicsEnsemble(DS, DA, E, (width, width)), DynamicsEnsemble(DS, DA, E, (width, width))

@@ -342,6 +342,14 @@ class MasterWeightAdamW:
         self.out.step()
 
 
+def ensemble_optimizer(model: DynamicsEnsemble, lr: float, weight_decay: float, dtype: torch.dtype,
+                       master_weights: str = "auto"):
+    """The optimiser fit_ensemble trains with: MasterWeightAdamW where use_master_weights says so, else AdamW."""
+    if use_master_weights(master_weights, model, dtype):
+        return MasterWeightAdamW(model, lr, weight_decay)
+    return make_optimizer(model, lr, weight_decay)
+
+
 def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig | None = None,
                  log=None) -> FitReport:
     """Train every member on (s, a, s'), with per-member early stopping on a holdout split.
@@ -372,10 +380,7 @@ def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig |
     rows = torch.stack([train[torch.randint(n_tr, (n_tr,), generator=g).to(dev)] if cfg.bootstrap else train
                         for g in gens])                                     # (E, n_tr)
     dtype = resolve_precision(cfg.precision, dev)
-    if use_master_weights(cfg.master_weights, model, dtype):
-        opt = MasterWeightAdamW(model, cfg.lr, cfg.weight_decay)
-    else:
-        opt = make_optimizer(model, cfg.lr, cfg.weight_decay)
+    opt = ensemble_optimizer(model, cfg.lr, cfg.weight_decay, dtype, cfg.master_weights)
     best = [float("inf")] * E
     best_epoch = [0] * E
     snapshot = [[p[k].detach().clone() for p in model.parameters()] for k in range(E)]

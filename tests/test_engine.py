@@ -51,7 +51,6 @@ def test_best_snapshot_is_a_copy_not_an_alias():
     assert any(abs(l - b) > 1e-7 for l, b in zip(last, rep.best_holdout_mse)) or len(rep.history) == 40
 
 
-
 def test_master_weight_update_is_torch_adamw():
     """adamw_update (eager and compiled) against torch.optim.AdamW on the same bfloat16 gradients."""
     from milo_lite.models import adamw_update, _fused_update
@@ -92,7 +91,6 @@ def test_master_weight_training_matches_autocast_training(members):
     for p, q in zip(ours.parameters(), ref.parameters()):
         assert torch.allclose(p, q, atol=1e-5)
     assert not torch.equal(ours.layers[1].weight, DynamicsEnsemble(3, 1, members, hidden=(32, 32)).layers[1].weight)
-
 
 
 def test_a_failing_compile_falls_back_to_autocast(monkeypatch):

@@ -242,20 +242,24 @@ def make_optimizer(model: nn.Module, lr: float, weight_decay: float = 0.0):
         return torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=weight_decay)
 
 
-def adamw_update(master, grad16, m, v, work16, step_size, bc2_sqrt, decay, beta1: float, beta2: float,
+def adamw_update(masters, grads, ms, vs, works, step_size, bc2_sqrt, decay, beta1: float, beta2: float,
                  eps: float) -> None:
-    """One AdamW step in place: float32 master and moments from a bfloat16 gradient; rewrites the bfloat16 copy.
+    """One AdamW step in place on lists of tensors: float32 masters and moments from bfloat16 (or
+    float32) gradients; where ``works[i]`` is not None, rewrites that bfloat16 working copy.
 
     The arithmetic of ``torch.optim.AdamW``; ``step_size`` = lr / (1 - beta1^t),
     ``bc2_sqrt`` = sqrt(1 - beta2^t), ``decay`` = 1 - lr * weight_decay (0-d tensors,
-    so a compiled version does not recompile as t grows).
+    so a compiled version does not recompile as t grows).  All tensors in one call, so a
+    compiled version is one graph call per step, not one per tensor.
     """
-    g = grad16.float()
-    master.mul_(decay)
-    m.lerp_(g, 1 - beta1)
-    v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
-    master.sub_(m / (v.sqrt() / bc2_sqrt + eps) * step_size)
-    work16.copy_(master)
+    for master, grad, m, v, work in zip(masters, grads, ms, vs, works):
+        g = grad.float()
+        master.mul_(decay)
+        m.lerp_(g, 1 - beta1)
+        v.mul_(beta2).addcmul_(g, g, value=1 - beta2)
+        master.sub_(m / (v.sqrt() / bc2_sqrt + eps) * step_size)
+        if work is not None:
+            work.copy_(master)
 
 
 def use_master_weights(setting: str, model: DynamicsEnsemble, dtype: torch.dtype) -> bool:
@@ -274,14 +278,15 @@ _FUSED_UPDATE = []      # [] not tried yet; [fn] compiled; [None] torch.compile 
 
 
 def _fused_update():
-    """adamw_update compiled into one loop over memory (reads 14, writes 14 bytes per weight), or None.
+    """adamw_update compiled into one loop over memory per tensor (reads 14, writes 14 bytes per weight), or None.
 
     Compiling is tried once, on a small probe, so that a missing C++ compiler (say) surfaces
     here and not in the middle of a fit; then it warns once and returns None."""
     if not _FUSED_UPDATE:
         fn = torch.compile(adamw_update, fullgraph=True, dynamic=True)
-        probe = [torch.zeros(16), torch.zeros(16, dtype=torch.bfloat16), torch.zeros(16), torch.zeros(16),
-                 torch.zeros(16, dtype=torch.bfloat16), torch.tensor(0.1), torch.tensor(1.0), torch.tensor(1.0)]
+        z = lambda dt=torch.float32: torch.zeros(16, dtype=dt)
+        probe = [[z()], [z(torch.bfloat16)], [z()], [z()], [z(torch.bfloat16)],
+                 torch.tensor(0.1), torch.tensor(1.0), torch.tensor(1.0)]
         try:
             fn(*probe, 0.9, 0.999, 1e-8)
         except Exception as e:      # inductor's failures have no common base class
@@ -301,7 +306,8 @@ class MasterWeightAdamW:
     in one compiled pass per tensor.  Autocast with torch's fused AdamW does the same
     arithmetic in three passes (cast the weights, cast the gradients, update), which is
     most of a step's memory traffic at the paper's sizes.  The output layer stays float32
-    (torch's fused AdamW).  ``compile=False``, or a machine where torch.compile cannot run,
+    (no working copy) and is updated in the same compiled call, so a step makes one call,
+    not one per tensor.  ``compile=False``, or a machine where torch.compile cannot run,
     uses the same update eagerly (about ten elementwise passes: correct, but slower).
     Build it after the last write to the model's parameters: the working copies are taken
     once, here, and then only the update keeps them in step with the master weights.
@@ -312,9 +318,9 @@ class MasterWeightAdamW:
         self.model, self.lr, self.weight_decay, self.betas, self.eps, self.t = model, lr, weight_decay, betas, eps, 0
         self.master = [p for layer in model.layers[:-1] for p in (layer.weight, layer.bias)]
         self.work = [p.detach().to(torch.bfloat16).requires_grad_() for p in self.master]
-        self.m = [torch.zeros_like(p) for p in self.master]
-        self.v = [torch.zeros_like(p) for p in self.master]
-        self.out = make_optimizer(model.layers[-1], lr, weight_decay)
+        self.out = [model.layers[-1].weight, model.layers[-1].bias]     # float32, trained as they are
+        self.m = [torch.zeros_like(p) for p in self.master + self.out]
+        self.v = [torch.zeros_like(p) for p in self.master + self.out]
         self.update = (_fused_update() if compile else None) or adamw_update
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -325,9 +331,8 @@ class MasterWeightAdamW:
         return self.model.layers[-1](x.float())
 
     def zero_grad(self, set_to_none: bool = True) -> None:
-        for w in self.work:
+        for w in self.work + self.out:
             w.grad = None
-        self.out.zero_grad(set_to_none=True)
 
     @torch.no_grad()
     def step(self) -> None:
@@ -335,11 +340,14 @@ class MasterWeightAdamW:
         (b1, b2), dev = self.betas, self.model.device
         scalars = [torch.tensor(x, device=dev) for x in
                    (self.lr / (1 - b1 ** self.t), math.sqrt(1 - b2 ** self.t), 1 - self.lr * self.weight_decay)]
-        for p, w, m, v in zip(self.master, self.work, self.m, self.v):
-            if w.grad is not None:      # 1-D views: one compiled kernel serves every shape
-                self.update(p.detach().view(-1), w.grad.view(-1), m.view(-1), v.view(-1), w.detach().view(-1),
-                            *scalars, b1, b2, self.eps)
-        self.out.step()
+        # (master, gradient holder, working copy or None) of every trained tensor, as 1-D views
+        rows = [(p, w, w.detach().view(-1)) for p, w in zip(self.master, self.work)] + [(p, p, None) for p in self.out]
+        lists = [[], [], [], [], []]
+        for (p, holder, work), m, v in zip(rows, self.m, self.v):
+            if holder.grad is not None:
+                for lst, x in zip(lists, (p.detach().view(-1), holder.grad.view(-1), m.view(-1), v.view(-1), work)):
+                    lst.append(x)
+        self.update(*lists, *scalars, b1, b2, self.eps)
 
 
 def ensemble_optimizer(model: DynamicsEnsemble, lr: float, weight_decay: float, dtype: torch.dtype,

@@ -52,26 +52,30 @@ def test_best_snapshot_is_a_copy_not_an_alias():
 
 
 def test_master_weight_update_is_torch_adamw():
-    """adamw_update (eager and compiled) against torch.optim.AdamW on the same bfloat16 gradients."""
+    """adamw_update (eager and compiled) against torch.optim.AdamW: a tensor with a bfloat16 gradient
+    and working copy, and one with a float32 gradient and none (the output layer), in one call."""
     from milo_lite.models import adamw_update, _fused_update
     g = torch.Generator().manual_seed(0)
-    w0 = torch.randn(3000, generator=g)
-    ref = torch.nn.Parameter(w0.clone())
-    opt = torch.optim.AdamW([ref], lr=1e-2, weight_decay=0.1, foreach=False)
+    w0, u0 = torch.randn(3000, generator=g), torch.randn(500, generator=g)
+    ref, ref_out = torch.nn.Parameter(w0.clone()), torch.nn.Parameter(u0.clone())
+    opt = torch.optim.AdamW([ref, ref_out], lr=1e-2, weight_decay=0.1, foreach=False)
     lr, wd, (b1, b2), eps = 1e-2, 0.1, (0.9, 0.999), 1e-8
-    states = {name: [w0.clone(), torch.zeros(3000), torch.zeros(3000), w0.bfloat16()] for name in ("eager", "compiled")}
+    states = {name: [[w0.clone(), u0.clone()], [torch.zeros(3000), torch.zeros(500)],
+                     [torch.zeros(3000), torch.zeros(500)], [w0.bfloat16(), None]] for name in ("eager", "compiled")}
     if _fused_update() is None:
         pytest.skip("torch.compile cannot run on this machine (the library falls back to autocast)")
     for t in range(1, 8):
         grad16 = (torch.randn(3000, generator=g) * 10 ** torch.randint(-4, 2, (3000,), generator=g)).bfloat16()
-        ref.grad = grad16.float()
+        grad_out = torch.randn(500, generator=g) * 10 ** torch.randint(-4, 2, (500,), generator=g)
+        ref.grad, ref_out.grad = grad16.float(), grad_out.clone()
         opt.step()
         scalars = [torch.tensor(lr / (1 - b1 ** t)), torch.tensor(math.sqrt(1 - b2 ** t)), torch.tensor(1 - lr * wd)]
         for name, fn in (("eager", adamw_update), ("compiled", _fused_update())):
-            master, m, v, work = states[name]
-            fn(master, grad16, m, v, work, *scalars, b1, b2, eps)
-            assert torch.allclose(master, ref.detach(), rtol=1e-5, atol=1e-7), (name, t)
-            assert torch.equal(work, master.bfloat16())
+            masters, m, v, works = states[name]
+            fn(masters, [grad16, grad_out], m, v, works, *scalars, b1, b2, eps)
+            assert torch.allclose(masters[0], ref.detach(), rtol=1e-5, atol=1e-7), (name, t)
+            assert torch.allclose(masters[1], ref_out.detach(), rtol=1e-5, atol=1e-7), (name, t)
+            assert torch.equal(works[0], masters[0].bfloat16())
 
 
 @pytest.mark.parametrize("members", [1, 3])

@@ -163,9 +163,9 @@ def paper_score(task: str, method: str, variant: str = "main"):
     """The paper's normalised score for a (task, method, variant) where it states one, else None."""
     if method != "milo":
         return None
-    if variant == "main":
-        return PAPER_MILO_SCORE.get(get_task(task).name)
     cov = PAPER_COVERAGE.get(get_task(task).name)
+    if variant == "main":   # Ant and Humanoid: Figure 2 gives no number; Table 3's main-data column does
+        return PAPER_MILO_SCORE.get(get_task(task).name, None if cov is None else cov[0])
     col = {"offline_b25": 1, "offline_random": 2}.get(variant)
     # (Hopper's second column is a 12% policy: our Hopper variants are offline_b50 and offline_random)
     return None if cov is None or col is None else cov[col]

@@ -61,6 +61,10 @@ def add_variant_arguments(q) -> None:
                    help="MILO iterations, one NPG step each (default: the preset's); results go to <preset>/iterations<N>/")
     q.add_argument("--samples-per-iter", type=int, default=None,
                    help="model steps per MILO iteration (default: the preset's); results go to <preset>/samples<N>/")
+    q.add_argument("--fill-samples", action="store_true",
+                   help="roll out trajectories until --samples-per-iter model steps, as the authors' sampler "
+                        "(default: samples / horizon trajectories, fewer steps where they end early); "
+                        "results go to <preset>/fill_samples/")
     q.add_argument("--tag", default=None,
                    help="not a variant but a rerun of one (e.g. on regenerated data): results go to "
                         "<preset>[/<variant>]/<TAG>/")
@@ -70,7 +74,7 @@ def variant_of(a, task: str, preset: str) -> tuple:
     """(config, variant folder name) of parsed variant options."""
     return mx.variant_config(task, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl,
                              a.lambda_penalty, a.reset_starts, a.ensemble_epochs, a.iterations,
-                             a.samples_per_iter)
+                             a.samples_per_iter, a.fill_samples)
 
 
 def result_folder(a, task: str, preset: str, variant: str) -> Path:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -30,7 +31,7 @@ from .checks import as_tensor, positive, same_length
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction, policy_update
 from .models import DynamicsEnsemble
 from .penalties import EnsembleDiscrepancy, SigmaPenalty
-from .rollouts import CalibratedModelEnv, ModelEnv, rollout
+from .rollouts import Batch, CalibratedModelEnv, ModelEnv, concat, rollout
 from .utils import atomic_torch_save, write_json_atomic
 
 
@@ -42,6 +43,10 @@ class MiloConfig:
     """Outer iterations, one NPG step each."""
     rollouts_per_iter: int = 200
     """Model trajectories per iteration (their steps make the NPG batch)."""
+    min_samples: int | None = None
+    """If set, further batches of trajectories are rolled out until the iteration holds at least this
+    many model steps, as the authors' sampler counts samples, not trajectories; None: one batch of
+    ``rollouts_per_iter`` trajectories, however early they end."""
     horizon: int = 100
     """Model rollout length."""
     expert_start_fraction: float = 0.2
@@ -86,6 +91,8 @@ class Milo:
                  bc_expert: dict | None = None, initial_states=None):
         positive(cfg.iterations, "iterations")
         positive(cfg.rollouts_per_iter, "rollouts_per_iter")
+        if cfg.min_samples is not None:
+            positive(cfg.min_samples, "min_samples")
         mmd.check_lambda(cfg.lambda_penalty)
         ds, da = model.obs_dim, model.act_dim
         dev = model.device                # data, policy and critic live where the model lives
@@ -176,10 +183,24 @@ class Milo:
         io = torch.randint(len(self.off_s), (n - n_e - n_i,), generator=self.gen).to(self.off_s.device)
         return torch.cat(parts + [self.off_s[io]])
 
+    def sample(self) -> Batch:
+        """This iteration's model rollouts: one batch of ``rollouts_per_iter`` trajectories, and with
+        ``min_samples`` more batches, sized by the mean length so far, until that many steps."""
+        cfg = self.cfg
+        batches, n, steps = [], cfg.rollouts_per_iter, 0
+        while True:
+            s0 = self.env.start(self.start_states(n), self.gen)
+            batches.append(rollout(self.env, lambda s: self.policy.sample(s, self.gen), s0, self.gen))
+            steps += batches[-1].n_steps
+            if cfg.min_samples is None or steps >= cfg.min_samples:
+                return concat(batches)
+            mean_len = steps / sum(len(b.mask) for b in batches)
+            # (at most four first batches at once: a padded batch is trajectories x longest length)
+            n = min(4 * cfg.rollouts_per_iter, math.ceil((cfg.min_samples - steps) / mean_len))
+
     def step(self) -> dict:
         cfg = self.cfg
-        s0 = self.env.start(self.start_states(cfg.rollouts_per_iter), self.gen)
-        batch = rollout(self.env, lambda s: self.policy.sample(s, self.gen), s0, self.gen)
+        batch = self.sample()
         m = batch.mask.bool()
         phi = self.rff(self.cost_input(batch.s, batch.a))                  # (B, T, D)
         w = mmd.discriminator(phi[m], self.phi_expert, cfg.normalize_w)

@@ -55,7 +55,10 @@ class ReproConfig:
     iterations: int = 300
     """MILO iterations (one NPG step each)."""
     samples_per_iter: int = 40_000
-    """Model steps per iteration (the paper's 40 000)."""
+    """Model steps per iteration (the paper's 40 000): without ``fill_samples``, the number of
+    trajectories is this over the horizon, fewer steps where they end early."""
+    fill_samples: bool = False
+    """Roll out more trajectories until samples_per_iter model steps, as the authors' sampler does."""
     lambda_penalty: float | None = None
     """None: the paper's per-task value."""
     normalize_w: bool = False
@@ -111,7 +114,7 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
                    expert_trajectories: int = 0, max_kl: float | None = None,
                    lambda_penalty: float | None = None, reset_starts: float | None = None,
                    ensemble_epochs: int | None = None, iterations: int | None = None,
-                   samples_per_iter: int | None = None) -> tuple:
+                   samples_per_iter: int | None = None, fill_samples: bool = False) -> tuple:
     """The preset's config with one experiment's change, and the variant's folder name ('main' if none)."""
     cfg = base = config_for(task, preset)
     if lambda_penalty is not None:
@@ -149,6 +152,9 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
                 raise ValueError(f"{name} must be >= 1, got {value}")
             cfg = replace(cfg, **{name: int(value)})
             parts.append(f"{prefix}{value}")
+    if fill_samples and not base.fill_samples:
+        cfg = replace(cfg, fill_samples=True)
+        parts.append("fill_samples")
     if lambda_penalty is not None and lambda_penalty != PAPER_LAMBDA[get_task(task).name]:
         parts.append(f"lambda{lambda_penalty:g}")
     else:
@@ -370,6 +376,7 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir
                              f"iterations than {cfg.iterations}; delete it to start over")
         write_json_atomic(key_file, run_key)
     mcfg = MiloConfig(iterations=cfg.iterations, rollouts_per_iter=max(1, cfg.samples_per_iter // spec.horizon),
+                      min_samples=cfg.samples_per_iter if cfg.fill_samples else None,
                       horizon=spec.horizon, lambda_penalty=lam, use_penalty=use_penalty, seed=10_000 + seed,
                       normalize_w=cfg.normalize_w, cost_clip=cfg.cost_clip, npg=cfg.npg, pg=cfg.pg,
                       progress=progress, checkpoint_every=5, initial_start_fraction=cfg.initial_start_fraction)

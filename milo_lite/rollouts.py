@@ -63,6 +63,19 @@ def rollout(env, policy_fn, s0: torch.Tensor, generator: torch.Generator | None 
     return Batch(S, A, S2, mask, done, extra, T)
 
 
+def concat(batches: list) -> Batch:
+    """Batches of trajectories as one batch, each padded to the longest with masked zeros."""
+    if len(batches) == 1:
+        return batches[0]
+    T = max(b.mask.shape[1] for b in batches)
+
+    def cat(xs):
+        return torch.cat([torch.nn.functional.pad(x, (0, 0) * (x.ndim - 2) + (0, T - x.shape[1])) for x in xs])
+    return Batch(cat([b.s for b in batches]), cat([b.a for b in batches]), cat([b.s_next for b in batches]),
+                 cat([b.mask for b in batches]), cat([b.done for b in batches]),
+                 {k: cat([b.extra[k] for b in batches]) for k in batches[0].extra}, batches[0].horizon)
+
+
 class ModelEnv:
     """The learned ensemble as an environment, strictly offline.
 

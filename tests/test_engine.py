@@ -263,7 +263,7 @@ def test_npg_on_true_pendulum_is_within_10_percent_of_cem_planner():
     assert npg_ret >= cem_ret - 0.1 * abs(cem_ret), (npg_ret, cem_ret)
 
 
-def small_milo(out_dir, iterations, seed=0):
+def small_milo(out_dir, iterations, seed=0, terminated_fn=None, **cfg_kw):
     s, a, s2 = toy_transitions(300)
     ens = DynamicsEnsemble(3, 1, 2, hidden=(16,), member_seeds=[1, 2])
     fit_ensemble(ens, s, a, s2, EnsembleFitConfig(epochs=3, lr=1e-3))
@@ -271,8 +271,31 @@ def small_milo(out_dir, iterations, seed=0):
     val = ValueFunction(3, hidden=(16,), generator=torch.Generator().manual_seed(seed + 1))
     cfg = MiloConfig(iterations=iterations, rollouts_per_iter=8, horizon=5, n_features=32, seed=seed,
                      checkpoint_every=2, progress=False, bc_warm_start=BCConfig(loss="mse", epochs=1),
-                     npg=NPGConfig(max_kl=0.05, cg_iters=5))
-    return Milo(ens, {"s": s, "a": a}, {"s": s[:40], "a": a[:40]}, pol, val, cfg, out_dir=out_dir)
+                     npg=NPGConfig(max_kl=0.05, cg_iters=5), **cfg_kw)
+    return Milo(ens, {"s": s, "a": a}, {"s": s[:40], "a": a[:40]}, pol, val, cfg, out_dir=out_dir,
+                terminated_fn=terminated_fn)
+
+
+def test_min_samples_rolls_out_until_the_step_budget():
+    """With min_samples, batches of trajectories are added until the steps reach it (the authors'
+    sampler); the first batch is the one a run without it draws, and concat pads with masked zeros."""
+    ends_early = lambda s: s[:, 0].abs() > 0.3           # most toy trajectories end within a step or two
+    one = small_milo(None, 1, terminated_fn=ends_early).sample()
+    assert len(one.mask) == 8 and one.n_steps < 30     # one batch: 8 trajectories, far fewer than 8 x 5 steps
+    filled = small_milo(None, 1, terminated_fn=ends_early, min_samples=60).sample()
+    assert filled.n_steps >= 60 and len(filled.mask) > 8
+    T = one.mask.shape[1]
+    for x, y in ((filled.s, one.s), (filled.a, one.a), (filled.mask, one.mask), (filled.done, one.done),
+                 (filled.extra["penalty"], one.extra["penalty"])):
+        assert torch.equal(x[:8, :T], y)                   # the same random stream: the same first batch
+    assert not filled.mask[:8, T:].any()                  # the first batch's rows, padded
+    # concat of batches equals padding each by hand
+    from milo_lite.rollouts import concat
+    both = concat([one, filled])
+    assert both.mask.shape == (8 + len(filled.mask), max(T, filled.mask.shape[1])) and both.n_steps == one.n_steps + filled.n_steps
+    assert torch.equal(both.s[8:, :filled.s.shape[1]], filled.s) and not both.mask[:8, T:].any()
+    with pytest.raises(ValueError, match="min_samples"):
+        small_milo(None, 1, min_samples=0)
 
 
 def test_checkpoint_resume_reproduces_uninterrupted_run(tmp_path):

@@ -102,6 +102,8 @@ def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
     cfg, v = mx.variant_config("Hopper", "cpu", max_kl=0.01)
     assert v == "max_kl0.01" and cfg.npg.max_kl == 0.01
     assert mx.variant_config("Hopper", "cpu", max_kl=mx.config_for("Hopper", "cpu").npg.max_kl)[1] == "main"
+    cfg, v = mx.variant_config("Walker2d", "cpu", ensemble_epochs=40, fill_samples=True)
+    assert v == "ensemble_epochs40_fill_samples" and cfg.fill_samples and not mx.config_for("Walker2d", "cpu").fill_samples
     cfg, v = mx.variant_config("Walker2d", "cpu", ensemble_epochs=40)
     assert v == "ensemble_epochs40" and cfg.ensemble_epochs == 40
     assert mx.variant_config("Walker2d", "cpu", ensemble_epochs=mx.config_for("Walker2d", "cpu").ensemble_epochs)[1] == "main"

@@ -278,14 +278,16 @@ _FUSED_UPDATE = []      # [] not tried yet; [fn] compiled; [None] torch.compile 
 
 
 def _fused_update():
-    """adamw_update compiled into one loop over memory per tensor (reads 14, writes 14 bytes per weight), or None.
+    """adamw_update compiled into one loop over memory per tensor (a bfloat16-trained weight: reads 14,
+    writes 14 bytes; a float32 one without working copy: reads 16, writes 12), or None.
 
     Compiling is tried once, on a small probe, so that a missing C++ compiler (say) surfaces
     here and not in the middle of a fit; then it warns once and returns None."""
     if not _FUSED_UPDATE:
         fn = torch.compile(adamw_update, fullgraph=True, dynamic=True)
         z = lambda dt=torch.float32: torch.zeros(16, dtype=dt)
-        probe = [[z()], [z(torch.bfloat16)], [z()], [z()], [z(torch.bfloat16)],
+        # both kinds of tensor, as a step passes them (a real step's list length recompiles once)
+        probe = [[z(), z()], [z(torch.bfloat16), z()], [z(), z()], [z(), z()], [z(torch.bfloat16), None],
                  torch.tensor(0.1), torch.tensor(1.0), torch.tensor(1.0)]
         try:
             fn(*probe, 0.9, 0.999, 1e-8)
@@ -347,7 +349,14 @@ class MasterWeightAdamW:
             if holder.grad is not None:
                 for lst, x in zip(lists, (p.detach().view(-1), holder.grad.view(-1), m.view(-1), v.view(-1), work)):
                     lst.append(x)
-        self.update(*lists, *scalars, b1, b2, self.eps)
+        try:
+            self.update(*lists, *scalars, b1, b2, self.eps)
+        except Exception as e:      # a compile of this step's tensor list failed (before any write)
+            if self.update is adamw_update:
+                raise
+            warnings.warn(f"compiled master-weight update failed ({type(e).__name__}: {e}); updating eagerly")
+            self.update = adamw_update
+            self.update(*lists, *scalars, b1, b2, self.eps)
 
 
 def ensemble_optimizer(model: DynamicsEnsemble, lr: float, weight_decay: float, dtype: torch.dtype,

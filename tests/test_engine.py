@@ -289,11 +289,18 @@ def test_min_samples_rolls_out_until_the_step_budget():
                  (filled.extra["penalty"], one.extra["penalty"])):
         assert torch.equal(x[:8, :T], y)                   # the same random stream: the same first batch
     assert not filled.mask[:8, T:].any()                  # the first batch's rows, padded
-    # concat of batches equals padding each by hand
+    # concat: the longer batch first, so the shorter one is padded; its rows keep their values and
+    # every padded entry, of every field, is zero
     from milo_lite.rollouts import concat
-    both = concat([one, filled])
-    assert both.mask.shape == (8 + len(filled.mask), max(T, filled.mask.shape[1])) and both.n_steps == one.n_steps + filled.n_steps
-    assert torch.equal(both.s[8:, :filled.s.shape[1]], filled.s) and not both.mask[:8, T:].any()
+    assert filled.mask.shape[1] > T
+    both = concat([filled, one])
+    n_f = len(filled.mask)
+    assert both.mask.shape == (n_f + 8, filled.mask.shape[1]) and both.n_steps == one.n_steps + filled.n_steps
+    assert both.horizon == one.horizon == 5
+    for x, y in ((both.s, one.s), (both.a, one.a), (both.s_next, one.s_next), (both.mask, one.mask),
+                 (both.done, one.done), (both.extra["penalty"], one.extra["penalty"])):
+        assert torch.equal(x[n_f:, :T], y) and not x[n_f:, T:].any()
+    assert torch.equal(both.s[:n_f], filled.s) and torch.equal(both.done[:n_f], filled.done)
     with pytest.raises(ValueError, match="min_samples"):
         small_milo(None, 1, min_samples=0)
 

@@ -100,7 +100,7 @@ def config_for(task: str, preset: str | None = None) -> ReproConfig:
         its = CPU_ITERATIONS.get(spec.name, 100)
         return replace(base, ensemble_hidden=(512, 512), ensemble_epochs=15, ensemble_lr=1e-3, iterations=its,
                        samples_per_iter=20_000, npg=replace(base.npg, max_kl=0.05))
-    return base
+    return replace(base, fill_samples=True)    # the paper's batch counts model steps, as the authors' sampler
 
 
 OFFLINE_LEVELS = ("behaviour_50", "behaviour_25", "random")
@@ -169,9 +169,9 @@ def paper_score(task: str, method: str, variant: str = "main"):
     """The paper's normalised score for a (task, method, variant) where it states one, else None."""
     if method != "milo":
         return None
+    if variant == "main":
+        return PAPER_MILO_SCORE.get(get_task(task).name)
     cov = PAPER_COVERAGE.get(get_task(task).name)
-    if variant == "main":   # Ant and Humanoid: Figure 2 gives no number; Table 3's main-data column does
-        return PAPER_MILO_SCORE.get(get_task(task).name, None if cov is None else cov[0])
     col = {"offline_b25": 1, "offline_random": 2}.get(variant)
     # (Hopper's second column is a 12% policy: our Hopper variants are offline_b50 and offline_random)
     return None if cov is None or col is None else cov[col]

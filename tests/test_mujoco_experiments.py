@@ -104,6 +104,7 @@ def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
     assert mx.variant_config("Hopper", "cpu", max_kl=mx.config_for("Hopper", "cpu").npg.max_kl)[1] == "main"
     cfg, v = mx.variant_config("Walker2d", "cpu", ensemble_epochs=40, fill_samples=True)
     assert v == "ensemble_epochs40_fill_samples" and cfg.fill_samples and not mx.config_for("Walker2d", "cpu").fill_samples
+    assert mx.config_for("Hopper", "paper").fill_samples and mx.variant_config("Hopper", "paper", fill_samples=True)[1] == "main"
     cfg, v = mx.variant_config("Walker2d", "cpu", ensemble_epochs=40)
     assert v == "ensemble_epochs40" and cfg.ensemble_epochs == 40
     assert mx.variant_config("Walker2d", "cpu", ensemble_epochs=mx.config_for("Walker2d", "cpu").ensemble_epochs)[1] == "main"
@@ -128,8 +129,8 @@ def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
         mx.variant_config("Hopper", "cpu", "behaviour_99")
     assert mx.paper_score("HalfCheetah", "milo", "offline_random") == 0.01
     assert mx.paper_score("Hopper", "milo", "offline_b50") is None and mx.paper_score("Hopper", "bc_expert") is None
-    # Figure 2's reading where it gives one, else Table 3's main-data column
-    assert mx.paper_score("Walker2d", "milo") == 0.7 and mx.paper_score("Humanoid", "milo") == 0.88
+    # Figure 2's reading; none for Humanoid, which the paper's text counts as not solved there
+    assert mx.paper_score("Walker2d", "milo") == 0.7 and mx.paper_score("Humanoid", "milo") is None
     # a variant run lands in its folder and uses the data it names
     res = tmp_path / "results"
     subprocess.run([sys.executable, "data_scripts/reproduce.py", "run", "--task", "Hopper", "--method", "bc_offline_expert",

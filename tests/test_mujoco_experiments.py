@@ -129,8 +129,10 @@ def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
         mx.variant_config("Hopper", "cpu", "behaviour_99")
     assert mx.paper_score("HalfCheetah", "milo", "offline_random") == 0.01
     assert mx.paper_score("Hopper", "milo", "offline_b50") is None and mx.paper_score("Hopper", "bc_expert") is None
-    # Figure 2's reading; none for Humanoid, which the paper's text counts as not solved there
+    # Figure 2's reading; Ant's from Table 3's main-data column; none for Humanoid, which the paper's
+    # text counts as not solved there
     assert mx.paper_score("Walker2d", "milo") == 0.7 and mx.paper_score("Humanoid", "milo") is None
+    assert mx.paper_score("Ant", "milo") == mx.PAPER_COVERAGE["Ant"][0] == 1.02
     # a variant run lands in its folder and uses the data it names
     res = tmp_path / "results"
     subprocess.run([sys.executable, "data_scripts/reproduce.py", "run", "--task", "Hopper", "--method", "bc_offline_expert",

@@ -32,7 +32,7 @@ METHODS = ("milo", "milo_no_penalty", "bc_expert", "bc_offline_expert", "valuedi
 # the paper's lambda_penalty table (the authors' code uses 2.5e-3 for Hopper)
 PAPER_LAMBDA = {"Hopper": 2.5e-4, "Walker2d": 1e-7, "HalfCheetah": 1e-4, "Ant": 1e-4, "Humanoid": 5e-4}
 # the paper's normalised MILO scores on the main data: Figure 2's readings (what issue-level targets
-# compare with); Ant's from Table 3's ~50% column (its main data), which Figure 2 gives no number for.
+# compare with); Ant's from Table 3's ~50% column (its main data; Figure 2's Ant bar has no reading here).
 # None for Humanoid: Table 3 has 0.88, but the text counts it as not solved with Figure 2's small expert sets
 PAPER_MILO_SCORE = {"Hopper": 0.9, "Walker2d": 0.7, "HalfCheetah": 0.9, "Ant": 1.02}
 EVAL_SEED = 3_000_000

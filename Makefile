@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 export MILO_PRESET ?= smoke
 export PYDEVD_DISABLE_FILE_VALIDATION = 1
 
-.PHONY: install book test unit notebooks book-check render-check tabular-results kernel-results datasets clean
+.PHONY: install book test test-avx2 unit notebooks book-check render-check tabular-results kernel-results datasets clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -48,6 +48,15 @@ book-check: install
 	    --all -W -n --keep-going; status=$$?; rm -f .config_noexec.yml; exit $$status
 
 test: unit notebooks book-check
+
+# `make test` as a CPU without AVX-512, AMX or fast bfloat16 (an AMD EPYC, say) runs it: float32
+# ensembles, and torch, oneDNN, MKL, OpenBLAS and NumPy held to their AVX2 code paths.  Run it
+# on a fresh clone beside `make test` before committing a chapter change.
+AVX2_ENV := MILO_PRECISION=float32 ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 \
+            MKL_ENABLE_INSTRUCTIONS=AVX2 OPENBLAS_CORETYPE=Haswell \
+            NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL AVX512_SPR"
+test-avx2: install
+	env $(AVX2_ENV) $(MAKE) test
 
 # Headless Chromium over the built book (run `make book` first); not part of CI.
 render-check: install

@@ -26,7 +26,8 @@ from torch import nn  # noqa: E402
 
 from milo_lite.milo import Milo, MiloConfig  # noqa: E402
 from milo_lite.models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, holdout_mse,  # noqa: E402
-                              MasterWeightAdamW, ensemble_optimizer, make_optimizer, resolve_precision,
+                              MasterWeightAdamW, ensemble_optimizer, fast_bf16_cpu, make_optimizer,
+                              resolve_precision,
                               train_step)
 from milo_lite.npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction  # noqa: E402
 from milo_lite.penalties import EnsembleDiscrepancy  # noqa: E402
@@ -68,6 +69,11 @@ def interleaved(fns: dict, rounds: int = 7, repeat: int = 5, warmup: int = 2) ->
 def machine_rates() -> dict:
     out = {}
     for name, dt in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
+        if dt == torch.bfloat16 and not fast_bf16_cpu():
+            # about 1 GFLOP/s without AMX against ~130 in float32: ten 2048^3 products would take minutes
+            print("no fast bfloat16 matmuls on this CPU (no AMX): bfloat16 rows skipped, float32 rows measured")
+            out[f"matmul_{name}_flops"] = None
+            continue
         a, b = torch.randn(2048, 2048, dtype=dt), torch.randn(2048, 2048, dtype=dt)
         out[f"matmul_{name}_flops"] = 2 * 2048**3 / timeit(lambda: a @ b, 10)
     x = torch.randn(64_000_000)

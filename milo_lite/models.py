@@ -9,6 +9,7 @@ seed, so the ensemble trains exactly as E separate models would.
 from __future__ import annotations
 
 import math
+import os
 import warnings
 from dataclasses import asdict, dataclass, field
 
@@ -19,18 +20,43 @@ from torch import nn
 from .checks import as_tensor, positive, same_length
 
 
+PRECISION_ENV = "MILO_PRECISION"
+
+
 def default_precision(device) -> torch.dtype:
-    """bfloat16 where the hardware has fast bf16 matmuls (CPU AMX, CUDA with bf16), else float32."""
+    """bfloat16 where the hardware has fast bf16 matmuls (CPU AMX, CUDA with bf16), else float32.
+
+    The environment variable ``MILO_PRECISION`` (``auto``, ``float32`` or ``bfloat16``) overrides
+    the choice, so a machine with AMX can run everything as one without it would."""
     device = torch.device(device)
+    forced = os.environ.get(PRECISION_ENV, "auto").strip().lower() or "auto"
+    if forced not in ("auto", "float32", "bfloat16"):
+        raise ValueError(f"{PRECISION_ENV} must be 'auto', 'float32' or 'bfloat16', got {forced!r}")
+    if forced != "auto":
+        return getattr(torch, forced)
     if device.type == "cuda":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float32
+    return torch.bfloat16 if device.type == "cpu" and fast_bf16_cpu() else torch.float32
+
+
+def fast_bf16_cpu() -> bool:
+    """Whether this CPU multiplies bf16 matrices at full speed: AMX tiles that oneDNN may use.
+
+    Without AMX (AMD EPYC, older Xeons) bf16 matmuls run about 100x slower than float32;
+    ``ONEDNN_MAX_CPU_ISA`` below AMX (as ``make test-avx2`` sets) turns them off as well."""
     amx = getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
-    return torch.bfloat16 if device.type == "cpu" and amx() else torch.float32
+    isa = os.environ.get("ONEDNN_MAX_CPU_ISA", "").strip().upper()
+    return bool(amx()) and (not isa or "AMX" in isa or isa == "ALL")
 
 
 def resolve_precision(precision: str, device) -> torch.dtype:
     if precision == "auto":
         return default_precision(device)
+    if precision == "bfloat16" and torch.device(device).type == "cpu" and not fast_bf16_cpu():
+        warnings.warn("precision='bfloat16' on a CPU without AMX: bfloat16 matmuls run about 100x slower "
+                      "than float32 here (1 against 130 GFLOP/s measured on an AMD EPYC); use 'auto' or "
+                      "'float32' unless the bfloat16 numbers themselves are the point", RuntimeWarning,
+                      stacklevel=2)
     if precision in ("float32", "bfloat16"):
         return getattr(torch, precision)
     raise ValueError(f"precision must be 'auto', 'float32' or 'bfloat16', got {precision!r}")

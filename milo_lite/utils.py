@@ -42,7 +42,41 @@ def versions() -> dict:
             out[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
             pass
+    out["cpu"] = cpu_info()
     return out
+
+
+# the environment variables that change which vector paths the numerical libraries take
+_CPU_PATH_ENV = ("MILO_PRECISION", "ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "MKL_ENABLE_INSTRUCTIONS",
+                 "OPENBLAS_CORETYPE", "NPY_DISABLE_CPU_FEATURES")
+
+
+def cpu_info() -> dict:
+    """The CPU a result ran on and the features that change its numbers (AVX-512, AMX, bf16)."""
+    model, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, val = line.partition(":")
+            if key.strip() == "model name":
+                model = val.strip()
+            elif key.strip() == "flags":
+                flags = set(val.split())
+                break
+    except OSError:
+        pass
+    info = {"model": model,
+            "features": sorted(flags & {"avx2", "fma", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16"})}
+    try:
+        import torch
+        from .models import fast_bf16_cpu
+        info["torch_capability"] = torch.backends.cpu.get_cpu_capability()
+        info["fast_bf16"] = fast_bf16_cpu()
+    except ImportError:
+        pass
+    env = {k: os.environ[k] for k in _CPU_PATH_ENV if k in os.environ}
+    if env:
+        info["env"] = env
+    return info
 
 
 def command_line() -> str:

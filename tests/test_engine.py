@@ -469,3 +469,27 @@ def test_tabular_sigma_fits_the_penalty_interface():
     from milo_lite.penalties import TabularPenalty
     pen = TabularPenalty(np.array([[0.5, 3.0], [0.1, 0.0]]), H=4)
     assert np.allclose(pen(np.array([0, 0, 1]), np.array([0, 1, 0])), [2.0, 8.0, 0.4])
+
+
+def test_precision_follows_milo_precision_and_the_cpu(monkeypatch):
+    """MILO_PRECISION overrides the hardware's choice; a CPU without AMX never defaults to bf16."""
+    from milo_lite import models
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True, raising=False)
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
+    monkeypatch.delenv("MILO_PRECISION", raising=False)
+    assert models.default_precision("cpu") == torch.bfloat16
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")            # oneDNN held below AMX: bf16 is slow
+    assert models.default_precision("cpu") == torch.float32
+    with pytest.warns(RuntimeWarning, match="without AMX"):
+        assert models.resolve_precision("bfloat16", "cpu") == torch.bfloat16
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA")
+    monkeypatch.setenv("MILO_PRECISION", "float32")
+    assert models.default_precision("cpu") == models.resolve_precision("auto", "cpu") == torch.float32
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
+    monkeypatch.setenv("MILO_PRECISION", "bfloat16")
+    assert models.default_precision("cpu") == torch.bfloat16
+    monkeypatch.delenv("MILO_PRECISION")
+    assert models.default_precision("cpu") == torch.float32
+    monkeypatch.setenv("MILO_PRECISION", "fp16")
+    with pytest.raises(ValueError, match="MILO_PRECISION must be"):
+        models.default_precision("cpu")

@@ -10,7 +10,8 @@ time), the final score of the LAST iterate (raw and normalised), config, preset,
 versions; the final policy beside it as <method>_seed<K>.policy.pt (a state dict, loaded with
 weights_only=True by mujoco_experiments.load_result_policy). Checkpoints live in results/<task>/scratch/ (not committed): a killed run resumes.
 Variants (`--offline LEVEL`, `--n-expert N`, `--expert-trajectories N`, `--max-kl X`, `--lambda-penalty X`,
-`--reset-starts X`, `--ensemble-epochs N`, `--iterations N`, `--samples-per-iter N`) go to a subfolder results/<task>/<preset>/<variant>/
+`--reset-starts X`, `--ensemble-epochs N`, `--iterations N`, `--samples-per-iter N`, `--clip-actions`,
+`--state-norm expert`, `--rff uniform`) go to a subfolder results/<task>/<preset>/<variant>/
 (offline_random, expert_pairs2000, expert_traj1, max_kl0.01, lambda0.0025, reset_starts0.8,
 ensemble_epochs40, ensemble_epochs40_iterations300_samples40000, ...). `--tag NAME` files a rerun of the same configuration (on regenerated data, say)
 under <preset>[/<variant>]/<NAME>/, so that the command stored in each result names its own folder.
@@ -65,6 +66,15 @@ def add_variant_arguments(q) -> None:
                    help="roll out trajectories until --samples-per-iter model steps, as the authors' sampler "
                         "(default: samples / horizon trajectories, fewer steps where they end early); "
                         "results go to <preset>/fill_samples/")
+    q.add_argument("--clip-actions", action="store_true",
+                   help="clamp sampled actions to the action box before the model, the penalty and the cost "
+                        "(the simulator and the authors); results go to <preset>/clip_actions/")
+    q.add_argument("--state-norm", default=None, choices=mx.STATE_NORM_RULES,
+                   help="end a model rollout at ||s|| >= 1e3 ('fixed', the default) or at twice the largest "
+                        "expert-state norm ('expert', the authors); results go to <preset>/state_norm_expert/")
+    q.add_argument("--rff", default=None, choices=("gaussian", "uniform"),
+                   help="MMD random-feature frequencies: 'gaussian' (the default, the paper's RBF kernel) or "
+                        "'uniform' (the authors' code); results go to <preset>/rff_uniform/")
     q.add_argument("--tag", default=None,
                    help="not a variant but a rerun of one (e.g. on regenerated data): results go to "
                         "<preset>[/<variant>]/<TAG>/")
@@ -74,7 +84,7 @@ def variant_of(a, task: str, preset: str) -> tuple:
     """(config, variant folder name) of parsed variant options."""
     return mx.variant_config(task, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl,
                              a.lambda_penalty, a.reset_starts, a.ensemble_epochs, a.iterations,
-                             a.samples_per_iter, a.fill_samples)
+                             a.samples_per_iter, a.fill_samples, a.clip_actions, a.state_norm, a.rff)
 
 
 def result_folder(a, task: str, preset: str, variant: str) -> Path:

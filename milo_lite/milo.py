@@ -31,7 +31,7 @@ from .checks import as_tensor, positive, same_length
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction, policy_update
 from .models import DynamicsEnsemble
 from .penalties import EnsembleDiscrepancy, SigmaPenalty
-from .rollouts import Batch, CalibratedModelEnv, ModelEnv, concat, rollout
+from .rollouts import Batch, CalibratedModelEnv, ModelEnv, clip_action, concat, rollout
 from .utils import atomic_torch_save, write_json_atomic
 
 
@@ -66,6 +66,10 @@ class MiloConfig:
     """lambda in c = (1 - lambda) f + lambda b."""
     cost_clip: str = "none"
     """'none' (the paper) or 'authors' (f clamped to [-1, 0])."""
+    action_clip: float | None = None
+    """Actions clamped to [-action_clip, action_clip] before they enter the model, the penalty and the
+    cost, as the simulator clamps them to its control range (the authors clip before the model step);
+    None: the sampled action as it is.  The policy gradient keeps the sampled action's log-probability."""
     use_penalty: bool = True
     """False: MILO without pessimism (b = 0)."""
     penalty_quantile: float = 1.0
@@ -123,10 +127,11 @@ class Milo:
         self.gen = torch.Generator().manual_seed(cfg.seed)
         if isinstance(model, DynamicsEnsemble):
             self.penalty = EnsembleDiscrepancy.fit(model, self.off_s, self.off_a, cfg.penalty_quantile)
-            self.env = ModelEnv(model, self.penalty, cfg.horizon, terminated_fn, max_state_norm)
+            self.env = ModelEnv(model, self.penalty, cfg.horizon, terminated_fn, max_state_norm, cfg.action_clip)
         else:   # a calibrated model (KNR, GP): its own sigma is the penalty
             self.penalty = SigmaPenalty(model)
-            self.env = CalibratedModelEnv(model, self.penalty, cfg.horizon, terminated_fn, max_state_norm)
+            self.env = CalibratedModelEnv(model, self.penalty, cfg.horizon, terminated_fn, max_state_norm,
+                                          cfg.action_clip)
         # the discriminator's input: [s, a] by default; a task may map it (e.g. angles to cos/sin)
         self.cost_input = cost_input_fn or (lambda s, a: torch.cat([s, a], dim=-1))
         x_e = self.cost_input(self.exp_s, self.exp_a)
@@ -202,7 +207,7 @@ class Milo:
         cfg = self.cfg
         batch = self.sample()
         m = batch.mask.bool()
-        phi = self.rff(self.cost_input(batch.s, batch.a))                  # (B, T, D)
+        phi = self.rff(self.cost_input(batch.s, clip_action(batch.a, cfg.action_clip)))   # (B, T, D)
         w = mmd.discriminator(phi[m], self.phi_expert, cfg.normalize_w)
         f = phi @ w
         b = batch.extra["penalty"] if cfg.use_penalty else torch.zeros_like(f)

@@ -82,6 +82,28 @@ class ReproConfig:
     eval_every: int = 10
     eval_episodes: int = 10
     """Real-simulator episodes per evaluation (reporting only)."""
+    clip_actions: bool = False
+    """Clamp each sampled action to the action box before the model, the penalty and the cost, as
+    the simulator clamps it to the control range and the authors clip before the model step."""
+    state_norm: str = "fixed"
+    """When a model rollout that leaves the data ends: 'fixed' at ||s|| >= 1e3 (a diverging model),
+    'expert' at ||s|| >= 2 max ||s_e|| over the expert pairs (the authors' rule)."""
+    rff_kind: str = "gaussian"
+    """MMD features: 'gaussian' (the paper's RBF kernel) or 'uniform' (the authors' frequencies, the
+    cost scale for which the paper's lambda table was set)."""
+
+
+STATE_NORM_RULES = ("fixed", "expert")
+FIXED_STATE_NORM = 1e3
+
+
+def state_norm_bound(cfg: ReproConfig, expert_s: torch.Tensor) -> float:
+    """The ||s|| at which a model rollout ends: 1e3, or twice the largest expert-state norm (the authors)."""
+    if cfg.state_norm == "fixed":
+        return FIXED_STATE_NORM
+    if cfg.state_norm == "expert":
+        return 2.0 * float(torch.as_tensor(expert_s).norm(dim=-1).max())
+    raise ValueError(f"state_norm must be one of {STATE_NORM_RULES}, got {cfg.state_norm!r}")
 
 
 CPU_ITERATIONS = {"HalfCheetah": 200, "Walker2d": 200}
@@ -116,9 +138,14 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
                    expert_trajectories: int = 0, max_kl: float | None = None,
                    lambda_penalty: float | None = None, reset_starts: float | None = None,
                    ensemble_epochs: int | None = None, iterations: int | None = None,
-                   samples_per_iter: int | None = None, fill_samples: bool = False) -> tuple:
+                   samples_per_iter: int | None = None, fill_samples: bool = False,
+                   clip_actions: bool = False, state_norm: str | None = None, rff_kind: str | None = None) -> tuple:
     """The preset's config with one experiment's change, and the variant's folder name ('main' if none)."""
     cfg = base = config_for(task, preset)
+    if state_norm is not None and state_norm not in STATE_NORM_RULES:
+        raise ValueError(f"state_norm must be one of {STATE_NORM_RULES}, got {state_norm!r}")
+    if rff_kind is not None and rff_kind not in ("gaussian", "uniform"):
+        raise ValueError(f"rff_kind must be 'gaussian' or 'uniform', got {rff_kind!r}")
     if lambda_penalty is not None:
         check_lambda(lambda_penalty)     # before an ensemble fit, not after it
     if max_kl is not None and max_kl != cfg.npg.max_kl:
@@ -157,6 +184,16 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
     if fill_samples and not base.fill_samples:
         cfg = replace(cfg, fill_samples=True)
         parts.append("fill_samples")
+    # the authors' model-rollout rules, one flag each
+    if clip_actions and not base.clip_actions:
+        cfg = replace(cfg, clip_actions=True)
+        parts.append("clip_actions")
+    if state_norm is not None and state_norm != base.state_norm:
+        cfg = replace(cfg, state_norm=state_norm)
+        parts.append(f"state_norm_{state_norm}")
+    if rff_kind is not None and rff_kind != base.rff_kind:
+        cfg = replace(cfg, rff_kind=rff_kind)
+        parts.append(f"rff_{rff_kind}")
     if lambda_penalty is not None and lambda_penalty != PAPER_LAMBDA[get_task(task).name]:
         parts.append(f"lambda{lambda_penalty:g}")
     else:
@@ -381,9 +418,11 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir
                       min_samples=cfg.samples_per_iter if cfg.fill_samples else None,
                       horizon=spec.horizon, lambda_penalty=lam, use_penalty=use_penalty, seed=10_000 + seed,
                       normalize_w=cfg.normalize_w, cost_clip=cfg.cost_clip, npg=cfg.npg, pg=cfg.pg,
-                      progress=progress, checkpoint_every=5, initial_start_fraction=cfg.initial_start_fraction)
+                      progress=progress, checkpoint_every=5, initial_start_fraction=cfg.initial_start_fraction,
+                      rff_kind=cfg.rff_kind, action_clip=action_bounds(task)[1] if cfg.clip_actions else None)
     m = Milo(prep["ensemble"], prep["offline"], prep["expert"], pol, val, mcfg, terminated_fn=termination_fn(task),
-             eval_fn=evaluate_cb, out_dir=out_dir, max_state_norm=1e3, bc_expert=prep["expert_bc"],
+             eval_fn=evaluate_cb, out_dir=out_dir, max_state_norm=state_norm_bound(cfg, prep["expert"]["s"]),
+             bc_expert=prep["expert_bc"],
              initial_states=prep["offline"]["initial_s"])
     resumed = m.iteration
     if resumed and m.history and "wall_s" in m.history[-1]:

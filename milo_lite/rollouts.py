@@ -4,15 +4,29 @@ Every environment-like object here has ``horizon``, ``step(s, a, generator)`` an
 ``terminated(s)``; a model step also returns the penalty of the (s, a) it was
 given, from the same batched forward.  Trajectories come back as (B, T, .) tensors
 with ``mask[b, t] = 1`` on real steps and ``done[b, t] = 1`` where a termination
-(not the time limit) ended the episode.
+(not the time limit) ended the episode.  With ``action_clip`` a model sees the action
+clamped to the box, as the simulator does; the batch keeps the action as sampled, whose
+log-probability the policy gradient needs.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
 
 from .penalties import EnsembleDiscrepancy, SigmaPenalty
+
+
+def check_action_clip(c: float | None) -> float | None:
+    if c is not None and not (isinstance(c, (int, float)) and math.isfinite(c) and c > 0):
+        raise ValueError(f"action_clip must be a positive finite bound or None, got {c!r}")
+    return None if c is None else float(c)
+
+
+def clip_action(a: torch.Tensor, bound: float | None) -> torch.Tensor:
+    """a clamped to the box [-bound, bound], as the simulator clamps ctrl to its range (None: a)."""
+    return a if bound is None else a.clamp(-bound, bound)
 
 
 @dataclass
@@ -88,10 +102,11 @@ class ModelEnv:
     """
 
     def __init__(self, ensemble, penalty: EnsembleDiscrepancy, horizon: int, terminated_fn=None,
-                 max_state_norm: float | None = None):
+                 max_state_norm: float | None = None, action_clip: float | None = None):
         self.ensemble, self.penalty, self.horizon = ensemble, penalty, int(horizon)
         self.terminated_fn = terminated_fn
         self.max_state_norm = max_state_norm
+        self.action_clip = check_action_clip(action_clip)
         self.members = None
 
     def start(self, s0: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
@@ -101,7 +116,7 @@ class ModelEnv:
     def step(self, s, a, generator=None):
         if self.members is None or len(self.members) != len(s):
             raise RuntimeError("call ModelEnv.start(s0) before stepping a new batch")
-        delta = self.ensemble.predict_delta(s, a)                  # (E, B, ds)
+        delta = self.ensemble.predict_delta(s, clip_action(a, self.action_clip))   # (E, B, ds)
         b = self.penalty.from_predictions(delta)
         s2 = s + delta[self.members, torch.arange(len(s), device=s.device)]
         return s2, {"penalty": b}
@@ -123,14 +138,17 @@ class CalibratedModelEnv:
     own noise is the randomness, as in the paper's P_hat.
     """
 
-    def __init__(self, model, penalty, horizon: int, terminated_fn=None, max_state_norm: float | None = None):
+    def __init__(self, model, penalty, horizon: int, terminated_fn=None, max_state_norm: float | None = None,
+                 action_clip: float | None = None):
         self.model, self.penalty, self.horizon = model, penalty, int(horizon)
         self.terminated_fn, self.max_state_norm = terminated_fn, max_state_norm
+        self.action_clip = check_action_clip(action_clip)
 
     def start(self, s0: torch.Tensor, generator: torch.Generator | None = None) -> torch.Tensor:
         return s0
 
     def step(self, s, a, generator=None):
+        a = clip_action(a, self.action_clip)
         if isinstance(self.penalty, SigmaPenalty) and hasattr(self.model, "sample_with_sigma"):
             s2, sig = self.model.sample_with_sigma(s, a, generator)     # one posterior for both (GP)
             return s2, {"penalty": self.penalty.from_sigma(sig)}

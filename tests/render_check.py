@@ -4,13 +4,17 @@
 
 Serves the book on 127.0.0.1, visits every HTML page, waits for MathJax, and
 fails on a missing image, a MathJax error (or TeX left unrendered) or a console
-error; saves one full-page screenshot per page.  Needs Debian's ``chromium`` and
-``chromium-driver`` and the ``render`` extra (selenium).  Not part of CI.
+error; saves one full-page screenshot per page.  Before any browser starts, every page's HTML is
+read for what a failed execution leaves behind (an error output, a traceback, a cross-reference
+or glued value left unresolved): ``--static`` runs only that part, without Chromium.  Needs Debian's
+``chromium`` and ``chromium-driver`` and the ``render`` extra (selenium).  Not part of CI.
 """
 from __future__ import annotations
 
 import functools
+import html
 import http.server
+import re
 import sys
 import tempfile
 import threading
@@ -34,6 +38,40 @@ if (window.MathJax && MathJax.startup && MathJax.startup.promise) {
   MathJax.startup.promise.then(finish, finish);
 } else { finish(); }
 """
+
+
+# what myst-nb and Sphinx leave in a page when a cell failed or a reference did not resolve
+_STATIC_MARKS = (
+    (re.compile(r'class="[^"]*\boutput traceback\b'), "an error output (a cell raised)"),
+    (re.compile(r"Traceback \(most recent call last\)"), "a Python traceback"),
+    (re.compile(r'class="[^"]*\boutput stderr\b'), "a stderr output"),
+    # a resolved reference is a link (<a ...><span class="std std-numref">); an unresolved one stays "xref"
+    (re.compile(r'<(?:span|code) class="xref std std-(?:numref|ref|doc)\b'), "an unresolved reference"),
+    (re.compile(r'class="[^"]*\bsystem-message\b'), "a docutils system message"),
+)
+
+
+def static_problems(page_html: str) -> list[str]:
+    """What in a built page shows that its build went wrong, each with the text it was found in."""
+    out = []
+    for pattern, what in _STATIC_MARKS:
+        for m in pattern.finditer(page_html):
+            near = html.unescape(re.sub(r"<[^>]+>", " ", page_html[m.start(): m.end() + 160]))
+            out.append(f"{what}: {' '.join(near.split())[:120]!r}")
+    return out
+
+
+def static_check(root: Path, pages: list[str]) -> list[str]:
+    failures = []
+    for page in pages:
+        problems = static_problems((root / page).read_text(encoding="utf-8", errors="replace"))
+        if problems:
+            failures.append(page)
+            print(f"FAIL {page}:")
+            for p in problems[:10]:
+                print(f"     {p}")
+    print(f"static check: {len(pages) - len(failures)} pages clean, {len(failures)} with a failed build's traces")
+    return failures
 
 
 def serve(root: Path):
@@ -61,13 +99,19 @@ def driver(profile: str):
     return webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=opts)
 
 
-def main(html_dir: str = "_build/html", shots: str = "_build/screenshots") -> int:
-    root, out = Path(html_dir), Path(shots)
+def main(*argv: str) -> int:
+    static_only = "--static" in argv
+    args = [a for a in argv if a != "--static"]
+    root, out = Path(args[0] if args else "_build/html"), Path(args[1] if len(args) > 1 else "_build/screenshots")
     if not (root / "index.html").exists():
         print(f"{root / 'index.html'} not found: run `make book` first", file=sys.stderr)
         return 2
+    pages = sorted(p.relative_to(root).as_posix() for p in root.rglob("*.html")
+                   if "_static" not in p.parts and "_sources" not in p.parts)
+    static_failures = static_check(root, pages)
+    if static_only:
+        return 1 if static_failures else 0
     out.mkdir(parents=True, exist_ok=True)
-    pages = sorted(p.relative_to(root).as_posix() for p in root.rglob("*.html") if "_static" not in p.parts)
     httpd = serve(root)
     base = f"http://127.0.0.1:{httpd.server_address[1]}/"
     failures = []
@@ -100,6 +144,7 @@ def main(html_dir: str = "_build/html", shots: str = "_build/screenshots") -> in
         finally:
             drv.quit()
             httpd.shutdown()
+    failures = sorted(set(failures) | set(static_failures))
     print(f"{len(pages) - len(failures)} passed, {len(failures)} failed")
     return 1 if failures else 0
 

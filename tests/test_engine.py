@@ -353,6 +353,37 @@ def test_model_rollouts_are_batched_and_follow_one_member():
     assert torch.allclose(batch.s_next[:, 0], expect) and batch.extra["penalty"].shape == (10, 4)
 
 
+def test_out_of_box_actions_step_the_model_as_their_clipped_version():
+    """With action_clip the model, its penalty and MILO's cost see clamp(a), as the simulator would;
+    the batch keeps the sampled action (its log-probability drives the policy gradient)."""
+    s, a, s2 = toy_transitions()
+    ens = DynamicsEnsemble(3, 1, 3, hidden=(16,))
+    fit_ensemble(ens, s, a, s2, EnsembleFitConfig(epochs=2, lr=1e-3))
+    pen = EnsembleDiscrepancy.fit(ens, s, a)
+    wild = torch.linspace(-3, 3, 10)[:, None]                     # 6 of 10 outside [-1, 1]
+    clipped = ModelEnv(ens, pen, horizon=1, action_clip=1.0)
+    plain = ModelEnv(ens, pen, horizon=1)
+    for env in (clipped, plain):
+        env.start(s[:10], torch.Generator().manual_seed(0))       # the same members for both
+    s_c, info_c = clipped.step(s[:10], wild)
+    s_p, info_p = plain.step(s[:10], wild.clamp(-1, 1))
+    assert torch.equal(s_c, s_p) and torch.equal(info_c["penalty"], info_p["penalty"])
+    assert not torch.equal(plain.step(s[:10], wild)[0], s_p)      # without the clip the model sees 3
+    batch = rollout(clipped, lambda x: wild, s[:10], torch.Generator().manual_seed(0))
+    assert torch.equal(batch.a[:, 0], wild)
+    # the cost's features read the clipped action
+    cfg = MiloConfig(iterations=1, rollouts_per_iter=4, horizon=2, progress=False, action_clip=1.0,
+                     bc_warm_start=BCConfig(epochs=0))
+    m = Milo(ens, {"s": s, "a": a}, {"s": s[:20], "a": a[:20]}, GaussianPolicy(3, 1), ValueFunction(3, hidden=(8,)), cfg)
+    seen = []
+    m.cost_input = lambda x, u: seen.append(u) or torch.cat([x, u], -1)
+    m.policy.sample = lambda x, g=None: torch.full((len(x), 1), 5.0)   # every action far outside
+    m.step()
+    assert float(seen[-1].abs().max()) == 1.0
+    with pytest.raises(ValueError, match="action_clip"):
+        ModelEnv(ens, pen, horizon=1, action_clip=-1.0)
+
+
 @pytest.mark.parametrize("bad, match", [
     (dict(s=torch.randn(10, 4)), "last dimension 3"),
     (dict(a=torch.full((10, 1), float("nan"))), "NaN or infinite"),

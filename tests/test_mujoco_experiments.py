@@ -120,6 +120,16 @@ def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
         mx.variant_config("Walker2d", "cpu", iterations=0)
     with pytest.raises(ValueError, match="samples_per_iter"):
         mx.variant_config("Walker2d", "cpu", samples_per_iter=-5)
+    cfg, v = mx.variant_config("Walker2d", "cpu", clip_actions=True, state_norm="expert", rff_kind="uniform")
+    assert v == "clip_actions_state_norm_expert_rff_uniform"
+    assert (cfg.clip_actions, cfg.state_norm, cfg.rff_kind) == (True, "expert", "uniform")
+    assert mx.variant_config("Walker2d", "cpu", state_norm="fixed", rff_kind="gaussian") == (base, "main")
+    with pytest.raises(ValueError, match="state_norm"):
+        mx.variant_config("Walker2d", "cpu", state_norm="huge")
+    with pytest.raises(ValueError, match="rff_kind"):
+        mx.variant_config("Walker2d", "cpu", rff_kind="laplace")
+    es = torch.tensor([[3.0, 4.0], [0.0, -6.0], [1.0, 1.0]])          # norms 5, 6, 1.41
+    assert mx.state_norm_bound(cfg, es) == 12.0 and mx.state_norm_bound(base, es) == 1e3
     cfg, v = mx.variant_config("Walker2d", "cpu", lambda_penalty=1e-3)
     assert v == "lambda0.001" and cfg.lambda_penalty == 1e-3
     assert mx.variant_config("Walker2d", "cpu", lambda_penalty=1e-7) == mx.variant_config("Walker2d", "cpu")

@@ -108,3 +108,36 @@ def test_committed_result_files_carry_their_provenance():
                 assert sorted(row["files"]) == sorted(p.name for p in f.parent.glob(f"{m}_seed*.json")), (f, m)
         elif "seed" in d:
             assert isinstance(d["seed"], int) and d["wall_s"] > 0, f
+
+
+def test_render_check_fails_on_a_page_from_a_failed_build(tmp_path):
+    """A tiny book built the way `make book` builds (--keep-going): the page whose cell raised and
+    whose figure reference is undefined is flagged, the clean page is not."""
+    import subprocess
+    import sys
+
+    import nbformat
+    sys.path.insert(0, str(ROOT / "tests"))
+    from render_check import static_check
+
+    def notebook(cells):
+        nb = nbformat.v4.new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "language": "python",
+                                                                             "display_name": "Python 3"}})
+        return nbformat.writes(nb)
+    (tmp_path / "clean.ipynb").write_text(notebook([nbformat.v4.new_markdown_cell("# Clean\n\nText."),
+                                                    nbformat.v4.new_code_cell("print(1 + 1)")]))
+    (tmp_path / "broken.ipynb").write_text(notebook([
+        nbformat.v4.new_markdown_cell("# Broken\n\nSee {numref}`fig-nowhere`."),
+        nbformat.v4.new_code_cell("assert 1 == 2, 'a claim that fails'")]))
+    (tmp_path / "_toc.yml").write_text("format: jb-book\nroot: clean\nchapters:\n  - file: broken\n")
+    (tmp_path / "_config.yml").write_text('title: t\nexecute:\n  execute_notebooks: force\n  allow_errors: false\n'
+                                          'sphinx:\n  config:\n    numfig: true\n')
+    jb = Path(sys.executable).with_name("jupyter-book")
+    r = subprocess.run([str(jb), "build", str(tmp_path), "--keep-going"], capture_output=True, text=True, timeout=300)
+    html_dir = tmp_path / "_build" / "html"
+    assert (html_dir / "broken.html").exists(), r.stdout[-2000:] + r.stderr[-2000:]
+    assert static_check(html_dir, ["clean.html", "broken.html"]) == ["broken.html"]
+    page = (html_dir / "broken.html").read_text()
+    from render_check import static_problems
+    kinds = " ".join(static_problems(page))
+    assert "error output" in kinds and "unresolved reference" in kinds, kinds

@@ -53,18 +53,21 @@ _CPU_PATH_ENV = ("MILO_PRECISION", "ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", 
 
 def cpu_info() -> dict:
     """The CPU a result ran on and the features that change its numbers (AVX-512, AMX, bf16)."""
-    model, flags = platform.processor() or platform.machine(), set()
+    model, flags, ident = platform.processor() or platform.machine(), set(), {}
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             key, _, val = line.partition(":")
-            if key.strip() == "model name":
+            key = key.strip()
+            if key == "model name":
                 model = val.strip()
-            elif key.strip() == "flags":
+            elif key in ("vendor_id", "cpu family", "model"):   # (a VM's model name can be generic)
+                ident[{"model": "model_number"}.get(key, key.replace(" ", "_"))] = val.strip()
+            elif key == "flags":
                 flags = set(val.split())
                 break
     except OSError:
         pass
-    info = {"model": model,
+    info = {"model": model, **ident,
             "features": sorted(flags & {"avx2", "fma", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16"})}
     try:
         import torch

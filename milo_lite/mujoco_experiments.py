@@ -391,6 +391,29 @@ def resumable(old: dict, new: dict) -> bool:
     return n_old <= n_new and {**old, "config": old_cfg} == {**new, "config": new_cfg}
 
 
+def milo_config(task: str, cfg: ReproConfig, seed: int, use_penalty: bool, progress: bool = False) -> MiloConfig:
+    """The MILO loop's settings of one run of ``cfg`` (the paper's lambda unless cfg sets one)."""
+    spec = get_task(task)
+    return MiloConfig(iterations=cfg.iterations, rollouts_per_iter=max(1, cfg.samples_per_iter // spec.horizon),
+                      min_samples=cfg.samples_per_iter if cfg.fill_samples else None,
+                      horizon=spec.horizon, lambda_penalty=penalty_weight(task, cfg), use_penalty=use_penalty,
+                      seed=10_000 + seed, normalize_w=cfg.normalize_w, cost_clip=cfg.cost_clip, npg=cfg.npg,
+                      pg=cfg.pg, progress=progress, checkpoint_every=5,
+                      initial_start_fraction=cfg.initial_start_fraction, rff_kind=cfg.rff_kind,
+                      action_clip=action_bounds(task)[1] if cfg.clip_actions else None)
+
+
+def milo_loop(prep: dict, cfg: ReproConfig, mcfg: MiloConfig, policy: GaussianPolicy, value: ValueFunction,
+              eval_fn=None, out_dir=None) -> Milo:
+    """The MILO loop on one seed's prepared data and ensemble, with the task's termination and the
+    run's rule for rollouts that leave the data."""
+    task = prep["task"]
+    return Milo(prep["ensemble"], prep["offline"], prep["expert"], policy, value, mcfg,
+                terminated_fn=termination_fn(task), eval_fn=eval_fn, out_dir=out_dir,
+                max_state_norm=state_norm_bound(cfg, prep["expert"]["s"]), bc_expert=prep["expert_bc"],
+                initial_states=prep["offline"]["initial_s"])
+
+
 def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir=None, progress: bool = False) -> dict:
     task = prep["task"]
     spec = get_task(task)
@@ -414,16 +437,8 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir
             raise ValueError(f"{out_dir} holds a checkpoint of another configuration, other data or more "
                              f"iterations than {cfg.iterations}; delete it to start over")
         write_json_atomic(key_file, run_key)
-    mcfg = MiloConfig(iterations=cfg.iterations, rollouts_per_iter=max(1, cfg.samples_per_iter // spec.horizon),
-                      min_samples=cfg.samples_per_iter if cfg.fill_samples else None,
-                      horizon=spec.horizon, lambda_penalty=lam, use_penalty=use_penalty, seed=10_000 + seed,
-                      normalize_w=cfg.normalize_w, cost_clip=cfg.cost_clip, npg=cfg.npg, pg=cfg.pg,
-                      progress=progress, checkpoint_every=5, initial_start_fraction=cfg.initial_start_fraction,
-                      rff_kind=cfg.rff_kind, action_clip=action_bounds(task)[1] if cfg.clip_actions else None)
-    m = Milo(prep["ensemble"], prep["offline"], prep["expert"], pol, val, mcfg, terminated_fn=termination_fn(task),
-             eval_fn=evaluate_cb, out_dir=out_dir, max_state_norm=state_norm_bound(cfg, prep["expert"]["s"]),
-             bc_expert=prep["expert_bc"],
-             initial_states=prep["offline"]["initial_s"])
+    m = milo_loop(prep, cfg, milo_config(task, cfg, seed, use_penalty, progress), pol, val, eval_fn=evaluate_cb,
+                  out_dir=out_dir)
     resumed = m.iteration
     if resumed and m.history and "wall_s" in m.history[-1]:
         t0 -= m.history[-1]["wall_s"]        # the curve's wall time continues across a resume

@@ -225,6 +225,38 @@ def test_a_variant_reuses_the_seeds_ensemble(fake_hopper_data, tmp_path):
     assert "master_weights" not in a["ensemble_fit"]["key"]["fit"] and "epochs" in a["ensemble_fit"]["key"]["fit"]
 
 
+def test_authors_rollout_variant_and_penalty_scale(fake_hopper_data, tmp_path):
+    """The authors' rollout rules run as a variant beside the main run, on the seed's one cached
+    ensemble; penalty_scale.py rebuilds that run's loop and measures its cost's two terms."""
+    res = tmp_path / "results"
+    base = [sys.executable, "data_scripts/reproduce.py", "run", "--task", "Hopper", "--method", "milo", "--seed", "0",
+            "--preset", "smoke", "--results", str(res), "--data-dir", str(fake_hopper_data), "--no-progress",
+            "--threads", "1"]
+    faithful = ["--clip-actions", "--state-norm", "expert", "--rff", "uniform"]
+    subprocess.run(base, cwd=ROOT, check=True, capture_output=True)
+    subprocess.run(base + faithful, cwd=ROOT, check=True, capture_output=True)
+    folder = res / "Hopper" / "smoke" / "clip_actions_state_norm_expert_rff_uniform"
+    a, b = (json.loads(f.read_text()) for f in (res / "Hopper" / "smoke" / "milo_seed0.json", folder / "milo_seed0.json"))
+    assert a["ensemble_fit"] == b["ensemble_fit"]
+    assert (b["config"]["clip_actions"], b["config"]["state_norm"], b["config"]["rff_kind"]) == (True, "expert", "uniform")
+    assert a["curve"] != b["curve"]
+    scale = [sys.executable, "data_scripts/penalty_scale.py", "--task", "Hopper", "--seed", "0", "--preset", "smoke",
+             "--results", str(res), "--data-dir", str(fake_hopper_data)]
+    subprocess.run(scale + faithful, cwd=ROOT, check=True, capture_output=True)
+    d = json.loads((folder / "diagnostics" / "penalty_scale_milo_seed0.json").read_text())
+    assert set(d["terms"]) == {"gaussian", "uniform"} and d["run_rff_kind"] == "uniform"
+    lam = d["lambda_penalty"]
+    assert lam == mx.PAPER_LAMBDA["Hopper"]
+    for t in d["terms"].values():
+        assert -1 <= t["f_clamped_mean"] <= 0 <= t["b_mean"] <= 1
+        assert t["lambda_b"] == pytest.approx(lam * t["b_mean"])
+        ipm = abs((1 - lam) * t["f_clamped_mean"])
+        assert t["penalty_share"] == pytest.approx(t["lambda_b"] / (ipm + t["lambda_b"]))
+    # the same rollouts and the same bandwidth (the expert's distances) for both kinds: only the frequencies differ
+    g, u = d["terms"]["gaussian"], d["terms"]["uniform"]
+    assert g["b_mean"] == u["b_mean"] and g["bandwidth"] == u["bandwidth"] and g["f_mean"] != u["f_mean"]
+
+
 def test_a_finished_run_extends_to_more_iterations_as_one_longer_run(fake_hopper_data, tmp_path):
     """Raising only the iteration count resumes the finished run; the result equals a run that
     had the longer budget from the start. Any other change of configuration is refused."""

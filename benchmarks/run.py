@@ -69,13 +69,18 @@ def interleaved(fns: dict, rounds: int = 7, repeat: int = 5, warmup: int = 2) ->
 def machine_rates() -> dict:
     out = {}
     for name, dt in (("float32", torch.float32), ("bfloat16", torch.bfloat16)):
+        n = 2048
         if dt == torch.bfloat16 and not fast_bf16_cpu():
             # about 1 GFLOP/s without AMX against ~130 in float32: ten 2048^3 products would take minutes
-            print("no fast bfloat16 matmuls on this CPU (no AMX): bfloat16 rows skipped, float32 rows measured")
-            out[f"matmul_{name}_flops"] = None
-            continue
-        a, b = torch.randn(2048, 2048, dtype=dt), torch.randn(2048, 2048, dtype=dt)
-        out[f"matmul_{name}_flops"] = 2 * 2048**3 / timeit(lambda: a @ b, 10)
+            n = 256
+            if resolve_precision("auto", "cpu") == torch.bfloat16:
+                print("MILO_PRECISION=bfloat16 on a CPU without fast bfloat16 (no AMX): the bfloat16 rows "
+                      "run at about 1/100 of float32's speed and take several minutes")
+            else:
+                print("no fast bfloat16 matmuls on this CPU (no AMX): the library trains in float32, "
+                      "so the bfloat16 rows are skipped; the float32 rows are measured")
+        a, b = torch.randn(n, n, dtype=dt), torch.randn(n, n, dtype=dt)
+        out[f"matmul_{name}_flops"] = 2 * n**3 / timeit(lambda: a @ b, 10)
     x = torch.randn(64_000_000)
     y = torch.empty_like(x)
     out["copy_bytes_per_s"] = 2 * x.numel() * 4 / timeit(lambda: y.copy_(x), 10)

@@ -29,10 +29,8 @@ def default_precision(device) -> torch.dtype:
     The environment variable ``MILO_PRECISION`` (``auto``, ``float32`` or ``bfloat16``) overrides
     the choice, so a machine with AMX can run everything as one without it would."""
     device = torch.device(device)
-    forced = os.environ.get(PRECISION_ENV, "auto").strip().lower() or "auto"
-    if forced not in ("auto", "float32", "bfloat16"):
-        raise ValueError(f"{PRECISION_ENV} must be 'auto', 'float32' or 'bfloat16', got {forced!r}")
-    if forced != "auto":
+    forced = precision_override()
+    if forced is not None:
         return getattr(torch, forced)
     if device.type == "cuda":
         return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float32
@@ -46,7 +44,15 @@ def fast_bf16_cpu() -> bool:
     ``ONEDNN_MAX_CPU_ISA`` below AMX (as ``make test-avx2`` sets) turns them off as well."""
     amx = getattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
     isa = os.environ.get("ONEDNN_MAX_CPU_ISA", "").strip().upper()
-    return bool(amx()) and (not isa or "AMX" in isa or isa == "ALL")
+    return bool(amx()) and (not isa or "AMX" in isa or isa in ("ALL", "DEFAULT"))
+
+
+def precision_override() -> str | None:
+    """The precision ``MILO_PRECISION`` forces ('float32' or 'bfloat16'), None when it is unset or 'auto'."""
+    forced = os.environ.get(PRECISION_ENV, "auto").strip().lower() or "auto"
+    if forced not in ("auto", "float32", "bfloat16"):
+        raise ValueError(f"{PRECISION_ENV} must be 'auto', 'float32' or 'bfloat16', got {forced!r}")
+    return None if forced == "auto" else forced
 
 
 def resolve_precision(precision: str, device) -> torch.dtype:

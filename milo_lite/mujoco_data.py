@@ -254,12 +254,16 @@ def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, off
     A file whose sidecar says it was made from the same policy file, seed and size is reused
     (after validation); anything else is regenerated."""
     from .data_policies import load_policies, load_policy
-    from .utils import command_line, versions
+    from .utils import command_line, cpu_info, versions
     import time
     spec = get_task(task)
     data_dir = Path(data_dir)
     meta_pol = load_policies(spec.name, data_dir)
     out = data_dir / spec.name / preset
+    # another CPU, or the same one held to other vector paths, rounds the policies' products
+    # differently: a file made on it is made again here, never reused
+    info = cpu_info()
+    cpu_path = {k: info.get(k) for k in ("vendor_id", "cpu_family", "model_number", "torch_capability", "env")}
     jobs = [("expert_pool", "expert", {"n_episodes": expert_episodes or EXPERT_EPISODES})]
     jobs += [(f"offline_{p}", p, {"n_transitions": offline_size or OFFLINE_SIZE[preset]}) for p in OFFLINE_POLICIES]
     written = {}
@@ -268,7 +272,7 @@ def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, off
         file_seed = seed * 10 + STREAM[fname]
         pol_sha = _file_sha256(data_dir / spec.name / entry["file"]) if "file" in entry else None
         key = {"task": spec.name, "policy": pname, "act": entry["act"], "policy_sha256": pol_sha,
-               "file_seed": file_seed, **size}
+               "file_seed": file_seed, **size, "cpu_path": cpu_path}
         side = out / f"{fname}.json"
         if reuse and side.exists() and (out / f"{fname}.npz").exists():
             try:

@@ -21,8 +21,8 @@ from .bc import BCConfig, behaviour_cloning
 from .envs import action_bounds, get_task, make, termination_fn
 from .milo import Milo, MiloConfig
 from .mmd import check_lambda
-from .models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ensemble, resolve_precision,
-                     save_ensemble, use_master_weights)
+from .models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ensemble, precision_override,
+                     resolve_precision, save_ensemble, use_master_weights)
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
 from .presets import get_preset
 from .utils import read_json, torch_threads, write_json_atomic
@@ -265,6 +265,9 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
     fit_key = asdict(fit_cfg)
     if not use_master_weights(fit_cfg.master_weights, fresh, resolve_precision(fit_cfg.precision, fresh.device)):
         del fit_key["master_weights"]     # trains as before the option existed: the same key as then
+    if fit_cfg.precision == "auto" and precision_override():
+        # MILO_PRECISION forces another dtype than the hardware's: never meet a model fitted in the other
+        fit_key["resolved_precision"] = str(resolve_precision("auto", fresh.device)).replace("torch.", "")
     # the cache is keyed by the data's digests and the whole fit: new data never meets an old model
     key = json.dumps({"task": spec.name, "level": level, "n": n, "seed": seed, "data_sha256": off["meta"].get("sha256"),
                       "members": cfg.ensemble_members, "hidden": list(cfg.ensemble_hidden),
@@ -400,7 +403,15 @@ def milo_config(task: str, cfg: ReproConfig, seed: int, use_penalty: bool, progr
                       seed=10_000 + seed, normalize_w=cfg.normalize_w, cost_clip=cfg.cost_clip, npg=cfg.npg,
                       pg=cfg.pg, progress=progress, checkpoint_every=5,
                       initial_start_fraction=cfg.initial_start_fraction, rff_kind=cfg.rff_kind,
-                      action_clip=action_bounds(task)[1] if cfg.clip_actions else None)
+                      action_clip=symmetric_bound(task) if cfg.clip_actions else None)
+
+
+def symmetric_bound(task: str) -> float:
+    """c of the task's action box [-c, c] (every MuJoCo task's box is symmetric)."""
+    low, high = action_bounds(task)
+    if low != -high:
+        raise ValueError(f"{task}'s action box [{low}, {high}] is not symmetric: clip_actions needs [-c, c]")
+    return high
 
 
 def milo_loop(prep: dict, cfg: ReproConfig, mcfg: MiloConfig, policy: GaussianPolicy, value: ValueFunction,

@@ -5,8 +5,9 @@
 Serves the book on 127.0.0.1, visits every HTML page, waits for MathJax, and
 fails on a missing image, a MathJax error (or TeX left unrendered) or a console
 error; saves one full-page screenshot per page.  Before any browser starts, every page's HTML is
-read for what a failed execution leaves behind (an error output, a traceback, a cross-reference
-or glued value left unresolved): ``--static`` runs only that part, without Chromium.  Needs Debian's
+read for what a failed execution leaves behind (an error output, a traceback, a stderr output, a
+cross-reference left unresolved; a missing glue key leaves no trace in the HTML, and
+tests/test_repo.py checks those): ``--static`` runs only that part, without Chromium.  Needs Debian's
 ``chromium`` and ``chromium-driver`` and the ``render`` extra (selenium).  Not part of CI.
 """
 from __future__ import annotations

@@ -521,6 +521,10 @@ def test_precision_follows_milo_precision_and_the_cpu(monkeypatch):
     assert models.default_precision("cpu") == torch.bfloat16
     monkeypatch.delenv("MILO_PRECISION")
     assert models.default_precision("cpu") == torch.float32
+    monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "DEFAULT")         # oneDNN's own name for no limit
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True, raising=False)
+    assert models.default_precision("cpu") == torch.bfloat16 and models.fast_bf16_cpu()
+    monkeypatch.delenv("ONEDNN_MAX_CPU_ISA")
     monkeypatch.setenv("MILO_PRECISION", "fp16")
     with pytest.raises(ValueError, match="MILO_PRECISION must be"):
         models.default_precision("cpu")

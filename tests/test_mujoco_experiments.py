@@ -15,6 +15,8 @@ import torch
 pytest.importorskip("milo_lite.envs", exc_type=ImportError)
 from milo_lite import envs  # noqa: E402
 from milo_lite import mujoco_experiments as mx  # noqa: E402
+from milo_lite.models import DynamicsEnsemble  # noqa: E402
+from milo_lite.npg import ValueFunction  # noqa: E402
 from milo_lite.valuedice import log_mixture_mean_exp  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -255,6 +257,25 @@ def test_authors_rollout_variant_and_penalty_scale(fake_hopper_data, tmp_path):
     # the same rollouts and the same bandwidth (the expert's distances) for both kinds: only the frequencies differ
     g, u = d["terms"]["gaussian"], d["terms"]["uniform"]
     assert g["b_mean"] == u["b_mean"] and g["bandwidth"] == u["bandwidth"] and g["f_mean"] != u["f_mean"]
+
+
+def test_the_run_hands_its_rollout_rules_to_the_loop(fake_hopper_data, monkeypatch):
+    """milo_config / milo_loop pass clip_actions, state_norm and rff_kind on; MILO_PRECISION=float32
+    on a bf16 machine gives the ensemble another cache key (never a model fitted in the other precision)."""
+    cfg, _ = mx.variant_config("Hopper", "smoke", clip_actions=True, state_norm="expert", rff_kind="uniform")
+    mcfg = mx.milo_config("Hopper", cfg, 0, True)
+    assert mcfg.action_clip == 1.0 and mcfg.rff_kind == "uniform" and mcfg.seed == 10_000
+    assert mx.milo_config("Hopper", mx.config_for("Hopper", "smoke"), 0, True).action_clip is None
+    prep = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False)
+    prep["ensemble"] = DynamicsEnsemble(12, 3, 2, hidden=(8,))
+    loop = mx.milo_loop(prep, cfg, mcfg, mx.new_policy("Hopper", cfg, 0), ValueFunction(12, hidden=(8,)))
+    assert loop.env.action_clip == 1.0 and loop.rff.kind == "uniform"
+    assert loop.env.max_state_norm == pytest.approx(2 * float(prep["expert"]["s"].norm(dim=-1).max()))
+    monkeypatch.delenv("MILO_PRECISION", raising=False)
+    plain = json.loads(mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False)["key"])["fit"]
+    monkeypatch.setenv("MILO_PRECISION", "float32")
+    forced = json.loads(mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False)["key"])["fit"]
+    assert "resolved_precision" not in plain and forced == {**plain, "resolved_precision": "float32"}
 
 
 def test_a_finished_run_extends_to_more_iterations_as_one_longer_run(fake_hopper_data, tmp_path):

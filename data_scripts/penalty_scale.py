@@ -25,16 +25,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import torch  # noqa: E402
 
-from milo_lite import envs, mmd, seed_everything  # noqa: E402
+from milo_lite import mmd  # noqa: E402
 from milo_lite import mujoco_experiments as mx  # noqa: E402
 from milo_lite.bc import BCConfig  # noqa: E402
 from milo_lite.npg import ValueFunction  # noqa: E402
-from milo_lite.presets import PRESETS, get_preset  # noqa: E402
 from milo_lite.rollouts import clip_action  # noqa: E402
-from milo_lite.utils import command_line, read_json, versions, write_json_atomic  # noqa: E402
-from reproduce import add_variant_arguments, result_folder, variant_of  # noqa: E402  (this folder)
+from milo_lite.utils import command_line, versions, write_json_atomic  # noqa: E402
+from reproduce import add_result_arguments, load_result_run  # noqa: E402  (this folder)
 
 KINDS = ("gaussian", "uniform")
 
@@ -56,27 +54,12 @@ def cost_terms(loop, batch, lam: float, clip: str) -> dict:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", required=True)
-    p.add_argument("--method", default="milo", choices=[m for m in mx.METHODS if m.startswith("milo")])
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--preset", default=None, choices=PRESETS)
-    add_variant_arguments(p)
-    p.add_argument("--results", default=str(ROOT / "results"))
-    p.add_argument("--data-dir", default=str(ROOT / "data"))
+    add_result_arguments(p)
     a = p.parse_args(argv)
-    torch.set_num_threads(1)
     t0 = time.time()
-    preset, spec = get_preset(a.preset), envs.get_task(a.task)
-    seed_everything(a.seed)
-    cfg, variant = variant_of(a, spec.name, preset)
-    folder = result_folder(a, spec.name, preset, variant)
-    res_file = folder / f"{a.method}_seed{a.seed}.json"
-    res = read_json(res_file)
-    policy = mx.load_result_policy(res_file, res)
-    prep = mx.prepare(spec.name, cfg, a.seed, preset, a.data_dir,
-                      cache_dir=mx.ensemble_cache_dir(a.results, spec.name, preset))
-    if prep["fit"]["key"] != res["ensemble_fit"]["key"]:
-        raise ValueError(f"the cached ensemble is not the one of {res_file}")
+    run = load_result_run(a)
+    preset, spec, cfg, variant, folder = run["preset"], run["spec"], run["cfg"], run["variant"], run["folder"]
+    prep, policy, res_file, res = run["prep"], run["policy"], run["result_file"], run["result"]
     lam = mx.penalty_weight(spec.name, cfg)
     value = ValueFunction(spec.obs_dim, cfg.value_hidden)   # never trained here
     loops = {}

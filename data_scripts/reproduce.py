@@ -80,6 +80,36 @@ def add_variant_arguments(q) -> None:
                         "<preset>[/<variant>]/<TAG>/")
 
 
+def add_result_arguments(p) -> None:
+    """The options that name one committed MILO result (for the scripts that diagnose a run)."""
+    p.add_argument("--task", required=True)
+    p.add_argument("--method", default="milo", choices=[m for m in mx.METHODS if m.startswith("milo")])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", default=None, choices=PRESETS)
+    add_variant_arguments(p)
+    p.add_argument("--results", default=str(ROOT / "results"))
+    p.add_argument("--data-dir", default=str(ROOT / "data"))
+
+
+def load_result_run(a) -> dict:
+    """The result named by ``add_result_arguments``' options, its final policy, and its seed's data and
+    cached ensemble (refused unless the cache holds the very ensemble the run used)."""
+    torch.set_num_threads(1)
+    preset, spec = get_preset(a.preset), get_task(a.task)
+    seed_everything(a.seed)
+    cfg, variant = variant_of(a, spec.name, preset)
+    folder = result_folder(a, spec.name, preset, variant)
+    res_file = folder / f"{a.method}_seed{a.seed}.json"
+    res = read_json(res_file)
+    policy = mx.load_result_policy(res_file, res)
+    prep = mx.prepare(spec.name, cfg, a.seed, preset, a.data_dir,
+                      cache_dir=mx.ensemble_cache_dir(a.results, spec.name, preset))
+    if prep["fit"]["key"] != res["ensemble_fit"]["key"]:
+        raise ValueError(f"the cached ensemble is not the one of {res_file}")
+    return {"preset": preset, "spec": spec, "cfg": cfg, "variant": variant, "folder": folder,
+            "result_file": res_file, "result": res, "policy": policy, "prep": prep}
+
+
 def variant_of(a, task: str, preset: str) -> tuple:
     """(config, variant folder name) of parsed variant options."""
     return mx.variant_config(task, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl,

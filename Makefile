@@ -51,10 +51,13 @@ test: unit notebooks book-check
 
 # `make test` as a CPU without AVX-512, AMX or fast bfloat16 (an AMD EPYC, say) runs it: float32
 # ensembles, and torch, oneDNN, MKL, OpenBLAS and NumPy held to their AVX2 code paths.  Run it
-# on a fresh clone beside `make test` before committing a chapter change.
+# on a fresh clone beside `make test` before committing a chapter change.  torch.compile gets a
+# cache of its own: its default cache does not key kernels by ATEN_CPU_CAPABILITY, and a kernel
+# compiled for AVX-512 and reused under avx2 computes half its elements wrong (measured).
 AVX2_ENV := MILO_PRECISION=float32 ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2 \
             MKL_ENABLE_INSTRUCTIONS=AVX2 OPENBLAS_CORETYPE=Haswell \
-            NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL AVX512_SPR"
+            NPY_DISABLE_CPU_FEATURES="X86_V4 AVX512_ICL AVX512_SPR" \
+            TORCHINDUCTOR_CACHE_DIR=$(CURDIR)/$(VENV)/torchinductor-avx2
 test-avx2: install
 	env $(AVX2_ENV) $(MAKE) test
 

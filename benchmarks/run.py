@@ -32,7 +32,8 @@ from milo_lite.models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble,
 from milo_lite.npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction  # noqa: E402
 from milo_lite.penalties import EnsembleDiscrepancy  # noqa: E402
 from milo_lite.rollouts import ModelEnv, rollout  # noqa: E402
-from milo_lite.utils import command_line, versions, write_json_atomic  # noqa: E402
+from milo_lite.utils import command_line, versions  # noqa: E402
+from milo_lite.io import write_json_atomic  # noqa: E402
 
 DS, DA, E, HIDDEN, BATCH, NPG_SAMPLES = 12, 3, 4, (1024, 1024), 256, 40_000
 

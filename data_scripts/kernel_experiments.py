@@ -26,7 +26,8 @@ import torch  # noqa: E402
 from milo_lite import kernel_experiments as ke  # noqa: E402
 from milo_lite import seed_everything  # noqa: E402
 from milo_lite.presets import PRESETS, get_preset  # noqa: E402
-from milo_lite.utils import command_line, versions, write_json_atomic  # noqa: E402
+from milo_lite.utils import command_line, versions  # noqa: E402
+from milo_lite.io import read_json, write_json_atomic  # noqa: E402
 
 
 def run(preset: str, out: Path, progress: bool = True, threads: int = 2) -> dict:
@@ -35,7 +36,7 @@ def run(preset: str, out: Path, progress: bool = True, threads: int = 2) -> dict
     torch.set_num_threads(threads)
     partial = out.with_name(out.name + ".partial.json")
     log = out.with_name(out.name + ".log.jsonl")
-    state = json.loads(partial.read_text()) if partial.exists() else {}
+    state = read_json(partial, "partial result", "delete it to start over") if partial.exists() else {}
     if state and (state.get("preset") != preset or state.get("config") != json.loads(json.dumps(asdict(cfg)))):
         raise SystemExit(f"{partial} belongs to another preset or configuration: delete it to start over")
     state.setdefault("preset", preset)

@@ -31,7 +31,8 @@ from milo_lite import mujoco_experiments as mx  # noqa: E402
 from milo_lite.bc import BCConfig  # noqa: E402
 from milo_lite.npg import ValueFunction  # noqa: E402
 from milo_lite.rollouts import clip_action  # noqa: E402
-from milo_lite.utils import command_line, versions, write_json_atomic  # noqa: E402
+from milo_lite.utils import command_line, versions  # noqa: E402
+from milo_lite.io import write_json_atomic  # noqa: E402
 from reproduce import add_result_arguments, load_result_run  # noqa: E402  (this folder)
 
 KINDS = ("gaussian", "uniform")

@@ -26,7 +26,8 @@ from milo_lite.pendulum import TASKS, Pendulum  # noqa: E402
 from milo_lite.pendulum_data import (evaluate_policy, load_policies, make_datasets, new_policy,  # noqa: E402
                                      save_policy, train_expert)
 from milo_lite.presets import PRESETS, get_preset  # noqa: E402
-from milo_lite.utils import command_line, versions, write_json_atomic  # noqa: E402
+from milo_lite.utils import command_line, versions  # noqa: E402
+from milo_lite.io import write_json_atomic  # noqa: E402
 
 DATA = ROOT / "data"
 SIZES = {"smoke": 20_000, "cpu": 100_000, "paper": 1_000_000}

@@ -36,7 +36,9 @@ from milo_lite import seed_everything  # noqa: E402
 from milo_lite import mujoco_experiments as mx  # noqa: E402
 from milo_lite.envs import get_task  # noqa: E402
 from milo_lite.presets import PRESETS, get_preset  # noqa: E402
-from milo_lite.utils import atomic_torch_save, command_line, read_json, versions, write_json_atomic  # noqa: E402
+from milo_lite.utils import command_line, versions  # noqa: E402
+from milo_lite.checks import integer  # noqa: E402
+from milo_lite.io import MAX_SEED, atomic_torch_save, check_writable, write_json_atomic  # noqa: E402
 
 
 def add_variant_arguments(q) -> None:
@@ -94,13 +96,14 @@ def add_result_arguments(p) -> None:
 def load_result_run(a) -> dict:
     """The result named by ``add_result_arguments``' options, its final policy, and its seed's data and
     cached ensemble (refused unless the cache holds the very ensemble the run used)."""
+    integer(a.seed, "--seed", 0, MAX_SEED)
     torch.set_num_threads(1)
     preset, spec = get_preset(a.preset), get_task(a.task)
     seed_everything(a.seed)
     cfg, variant = variant_of(a, spec.name, preset)
     folder = result_folder(a, spec.name, preset, variant)
     res_file = folder / f"{a.method}_seed{a.seed}.json"
-    res = read_json(res_file)
+    res = mx.read_result(res_file)
     policy = mx.load_result_policy(res_file, res)
     prep = mx.prepare(spec.name, cfg, a.seed, preset, a.data_dir,
                       cache_dir=mx.ensemble_cache_dir(a.results, spec.name, preset))
@@ -130,7 +133,14 @@ def check_tag(tag: str | None) -> None:
                          f"got {tag!r}")
 
 
+def check_common(a) -> None:
+    """What the options of every command must be, checked before any data is read."""
+    integer(a.seed, "--seed", 0, MAX_SEED)
+    integer(getattr(a, "threads", 1), "--threads", 1, 1024)
+
+
 def cmd_run(a) -> Path:
+    check_common(a)
     torch.set_num_threads(a.threads)
     preset = get_preset(a.preset)
     spec = get_task(a.task)
@@ -138,15 +148,23 @@ def cmd_run(a) -> Path:
     cfg, variant = variant_of(a, spec.name, preset)
     out = result_folder(a, spec.name, preset, variant) / f"{a.method}_seed{a.seed}.json"
     scratch = Path(a.results) / spec.name / "scratch" / preset / variant / (a.tag or "")
+    check_writable(out.parent), check_writable(scratch)     # now, not after a 15-minute ensemble fit
     t0 = time.time()
     res = mx.run(spec.name, a.method, a.seed, preset, data_dir=a.data_dir, scratch=scratch, cfg=cfg,
                  progress=not a.no_progress, ensemble_cache=mx.ensemble_cache_dir(a.results, spec.name, preset))
     policy = res.pop("policy")
+    f = res["final"]
+    if not all(np.isfinite([f["return_mean"], f["normalized"]])) or \
+            not all(torch.isfinite(p).all() for p in policy.parameters()):
+        raise SystemExit(f"{spec.name} {a.method} seed {a.seed}: the final policy or its return is not finite "
+                         f"(return {f['return_mean']}); nothing written to {out}")
+    if a.method.startswith("milo") and len(res["curve"]) != cfg.iterations:
+        raise SystemExit(f"{spec.name} {a.method} seed {a.seed}: the curve has {len(res['curve'])} rows, expected "
+                         f"{cfg.iterations}; nothing written to {out}")
     res |= {"command": command_line(), "versions": versions(), "wall_s": time.time() - t0,
             "threads": a.threads}
     atomic_torch_save(policy.state_dict(), mx.policy_file(out))
     write_json_atomic(out, res)
-    f = res["final"]
     print(f"{spec.name} {a.method} seed {a.seed}: return {f['return_mean']:.0f} ± {f['return_std']:.0f} "
           f"(normalised {f['normalized']:.2f}) -> {out}")
     return out
@@ -157,12 +175,15 @@ def cmd_summary(a) -> Path:
     spec = get_task(a.task)
     _, variant = variant_of(a, spec.name, preset)
     folder = result_folder(a, spec.name, preset, variant)
+    if not any(folder.glob("*_seed*.json")):
+        raise SystemExit(f"no result files (<method>_seed<K>.json) in {folder}: check --results, --preset "
+                         f"and the variant options")
     rows = {}
     for m in mx.METHODS:
         files = sorted(folder.glob(f"{m}_seed*.json"))
         if not files:
             continue
-        res = [read_json(f) for f in files]
+        res = [mx.read_result(f) for f in files]
         sc = np.array([r["final"]["normalized"] for r in res])
         sr = np.array([r["final"]["normalized_random"] for r in res])
         rows[m] = {"seeds": [r["seed"] for r in res], "normalized_mean": float(sc.mean()),

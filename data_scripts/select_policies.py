@@ -29,7 +29,8 @@ sys.path.insert(0, str(ROOT))
 from milo_lite.data_policies import DataPolicy, SquashedGaussianMLP  # noqa: E402
 from milo_lite.envs import action_bounds, get_task  # noqa: E402
 from milo_lite.mujoco_data import collect  # noqa: E402
-from milo_lite.utils import command_line, versions, write_json_atomic  # noqa: E402
+from milo_lite.utils import command_line, versions  # noqa: E402
+from milo_lite.io import read_json, write_json_atomic  # noqa: E402
 
 EVAL_SEED = 1_000_000       # evaluation episodes never share reset seeds with the datasets
 SCREEN_SEED = 2_000_000     # choosing uses other episodes than reporting (no winner's curse)
@@ -51,11 +52,16 @@ def main(argv=None) -> Path:
     t0 = time.time()
     spec = get_task(a.task)
     run = Path(a.run or ROOT / "runs" / "experts" / f"{spec.name}_seed0")
-    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines() if line.strip()]
+    log = []
+    for k, line in enumerate((run / "log.jsonl").read_text().splitlines(), 1):
+        try:
+            log.append(json.loads(line)) if line.strip() else None
+        except json.JSONDecodeError as e:
+            raise SystemExit(f"{run / 'log.jsonl'} line {k} is not valid JSON ({e}): the training log is damaged")
     log = [r for r in log if (run / "snapshots" / f"step{r['step']}.npz").exists()]
     if not log:
         raise FileNotFoundError(f"{run}: no snapshots with log entries")
-    run_info = json.loads((run / "run.json").read_text()) if (run / "run.json").exists() else {}
+    run_info = read_json(run / "run.json", "training run record") if (run / "run.json").exists() else {}
     if not run_info and (run / "checkpoint.pt").exists():   # a run still going: its checkpoint's arguments
         import torch
         args = torch.load(run / "checkpoint.pt", weights_only=True)["args"]

@@ -17,7 +17,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a check
 from milo_lite import seed_everything  # noqa: E402
 from milo_lite.presets import PRESETS, get_preset  # noqa: E402
 from milo_lite.tabular import experiments as ex  # noqa: E402
-from milo_lite.utils import command_line, versions, write_json_atomic  # noqa: E402
+from milo_lite.utils import command_line, versions  # noqa: E402
+from milo_lite.io import write_json_atomic  # noqa: E402
 
 
 def run(preset: str, progress: bool = True) -> dict:

@@ -31,7 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from milo_lite import envs  # noqa: E402
 from milo_lite.data_policies import SquashedGaussianMLP  # noqa: E402
 from milo_lite.models import EnsembleLinear  # noqa: E402
-from milo_lite.utils import atomic_torch_save, command_line, seed_everything, versions, write_json_atomic  # noqa: E402
+from milo_lite.utils import command_line, seed_everything, versions  # noqa: E402
+from milo_lite.io import atomic_torch_save, load_torch, save_npz_atomic, write_json_atomic  # noqa: E402
 
 
 @dataclass
@@ -111,18 +112,22 @@ class Buffer:
         return [torch.from_numpy(x[idx]) for x in (self.s, self.a, self.r, self.s2, self.d)]
 
     def save(self, path: Path):
-        tmp = path.with_name("buffer.tmp.npz")
         n = self.size
-        np.savez(tmp, s=self.s[:n], a=self.a[:n], r=self.r[:n], s2=self.s2[:n], d=self.d[:n])
-        tmp.replace(path)
+        save_npz_atomic(path, dict(s=self.s[:n], a=self.a[:n], r=self.r[:n], s2=self.s2[:n], d=self.d[:n]))
 
     def load(self, path: Path, n: int):
         """The first n rows (the buffer only grows: a file written after the checkpoint has extra rows)."""
-        with np.load(path, allow_pickle=False) as z:
-            if len(z["r"]) < n:
-                raise ValueError(f"{path} has {len(z['r'])} rows, the checkpoint needs {n}: delete the run folder")
-            self.s[:n], self.a[:n], self.r[:n] = z["s"][:n], z["a"][:n], z["r"][:n]
-            self.s2[:n], self.d[:n] = z["s2"][:n], z["d"][:n]
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if len(z["r"]) < n:
+                    raise ValueError(f"{path} has {len(z['r'])} rows, the checkpoint needs {n}: delete the run folder")
+                self.s[:n], self.a[:n], self.r[:n] = z["s"][:n], z["a"][:n], z["r"][:n]
+                self.s2[:n], self.d[:n] = z["s2"][:n], z["d"][:n]
+        except ValueError:
+            raise
+        except Exception as e:    # missing, truncated, a member missing or damaged
+            raise ValueError(f"replay buffer {path} is damaged ({type(e).__name__}: {e}): delete the run folder "
+                             f"to start over") from None
         self.size = n
 
 
@@ -175,7 +180,7 @@ def main(args: Args) -> Path:
 
     ckpt = out / "checkpoint.pt"
     if ckpt.exists():
-        st = torch.load(ckpt, weights_only=True)
+        st = load_torch(ckpt, "SAC checkpoint", f"delete {out} to start over (or use another --out)")
         free = ("progress", "max_minutes", "total_steps")  # a run may be resumed with a larger budget
         if {k: v for k, v in st["args"].items() if k not in free} != \
                 {k: v for k, v in dataclasses.asdict(args).items() if k not in free}:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 
 
@@ -31,6 +32,28 @@ def positive(value, name: str, allow_zero: bool = False) -> float:
     if not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
         raise ValueError(f"{name} must be {'>= 0' if allow_zero else '> 0'} and finite, got {value!r}")
     return v
+
+
+def integer(value, name: str, lo: int = 1, hi: int | None = None, none_ok: bool = False):
+    """An integer in [lo, hi] (None passes where ``none_ok``), e.g. a count or a seed from the command line."""
+    if value is None and none_ok:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo or \
+            (hi is not None and value > hi):
+        span = f"[{lo}, {hi}]" if hi is not None else f">= {lo}"
+        raise ValueError(f"{name} must be an integer in {span}, got {value!r}")
+    return int(value)
+
+
+def number_in(value, name: str, lo: float, hi: float = math.inf, lo_open: bool = False, none_ok: bool = False):
+    """A finite number in [lo, hi] ((lo, hi] where ``lo_open``); None passes where ``none_ok``."""
+    if value is None and none_ok:
+        return None
+    ok = isinstance(value, (int, float, np.floating)) and not isinstance(value, bool) and math.isfinite(value) \
+        and (value > lo if lo_open else value >= lo) and value <= hi
+    if not ok:
+        raise ValueError(f"{name} must be a finite number in {'(' if lo_open else '['}{lo}, {hi}], got {value!r}")
+    return float(value)
 
 
 def same_length(**tensors) -> int:

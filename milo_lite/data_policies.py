@@ -15,6 +15,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from .io import field, read_json, save_npz_atomic
+
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 ACT_MODES = ("mean", "sample", "uniform")
 
@@ -73,33 +75,41 @@ class SquashedGaussianMLP(nn.Module):
         arrays["shape"] = np.array([self.obs_dim, self.act_dim, *self.hidden], dtype=np.int64)
         arrays["act_scale"] = np.array(self.act_scale, dtype=np.float64)
         arrays["meta"] = np.array(json.dumps(meta))
-        tmp = path.with_name(path.stem + ".tmp.npz")
-        np.savez(tmp, **arrays)
-        tmp.replace(path)
-        return path
+        return save_npz_atomic(path, arrays)
 
     @classmethod
     def load_npz(cls, path) -> "SquashedGaussianMLP":
+        """A policy written by :meth:`save_npz`, checked: sizes in range before anything is allocated,
+        ``act_scale`` finite and > 0, weights finite, ``obs_std`` > 0, ``obs_clip`` > 0."""
+        from .io import check_sizes, load_state_checked
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"policy file {path} does not exist")
         try:
             with np.load(path, allow_pickle=False) as z:
-                shape = [int(x) for x in z["shape"]]
+                shape = z["shape"].tolist()
                 scale = float(z["act_scale"])
                 state = {k[2:]: torch.from_numpy(z[k]) for k in z.files if k.startswith("w/")}
         except Exception as e:  # KeyError, ValueError, OSError, zipfile.BadZipFile
             raise ValueError(f"policy file {path} is not a valid policy npz: {type(e).__name__}: {e}") from None
-        if len(shape) < 2:
+        if not isinstance(shape, list) or len(shape) < 2:
             raise ValueError(f"policy file {path}: field 'shape' is {shape}, expected [obs_dim, act_dim, hidden...]")
+        shape = check_sizes(shape, path, "policy file")
+        if not (np.isfinite(scale) and scale > 0):
+            raise ValueError(f"policy file {path}: field 'act_scale' is {scale}, expected a finite number > 0")
         pol = cls(shape[0], shape[1], tuple(shape[2:]), act_scale=scale)
         for k, v in pol.state_dict().items():   # files without a normaliser: identity
             if k.startswith("obs_"):
                 state.setdefault(k, v)
-        try:
-            pol.load_state_dict(state)
-        except RuntimeError as e:
-            raise ValueError(f"policy file {path}: weights do not match shape {shape}: {e}") from None
+        clip = state.pop("obs_clip")              # may be inf (no clipping), never NaN or <= 0
+        if clip.numel() != 1 or not float(clip) > 0:
+            raise ValueError(f"policy file {path}: 'obs_clip' is {clip.tolist()}, expected one number > 0 (inf: none)")
+        std = state.get("obs_std")
+        if isinstance(std, torch.Tensor) and std.is_floating_point() and not (std > 0).all():
+            raise ValueError(f"policy file {path}: 'obs_std' has entries <= 0 or NaN (the normaliser divides by it)")
+        state["obs_clip"] = torch.tensor(1.0)    # checked above: keep it out of the finiteness check
+        load_state_checked(pol, state, path, "policy file")
+        pol.obs_clip.fill_(float(clip))
         return pol
 
 
@@ -126,17 +136,22 @@ def load_policies(task: str, data_dir="data") -> dict:
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: train and select the policies first "
                                 f"(data_scripts/train_expert.py, data_scripts/select_policies.py)")
-    try:
-        meta = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path} is not valid JSON: {e}") from None
+    meta = read_json(path, "policy list")
+    pols = field(meta, "policies", dict, path)
     for name in ("expert", "behaviour_50", "behaviour_25", "random"):
-        entry = meta.get("policies", {}).get(name)
+        entry = pols.get(name)
         if entry is None:
-            raise ValueError(f"{path}: policy {name!r} is missing (has {sorted(meta.get('policies', {}))})")
-        for f in ("act", "return_mean") + (() if entry.get("act") == "uniform" else ("file",)):
-            if f not in entry:
-                raise ValueError(f"{path}: policy {name!r} has no field {f!r}")
+            raise ValueError(f"{path}: policy {name!r} is missing (has {sorted(pols)})")
+        where = f"{path} policy {name!r}:"
+        if not isinstance(entry, dict):
+            raise ValueError(f"{where} expected an object, got {type(entry).__name__}")
+        if entry.get("act") not in ACT_MODES:
+            raise ValueError(f"{where} field 'act' is {entry.get('act')!r}, expected one of {ACT_MODES}")
+        field(entry, "return_mean", "number", path, f"policy {name!r} in")
+        if entry["act"] != "uniform":
+            f = field(entry, "file", str, path, f"policy {name!r} in")
+            if Path(f).is_absolute() or ".." in Path(f).parts:
+                raise ValueError(f"{where} field 'file' is {f!r}, expected a path inside data/{task}/")
     return meta
 
 

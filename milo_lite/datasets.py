@@ -1,13 +1,11 @@
 """Offline and expert datasets on disk: npz (no pickle) with a JSON sidecar, validated on load."""
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 
 import numpy as np
 
-from .utils import write_json_atomic
+from .io import read_json, save_npz_atomic, write_json_atomic
 
 FIELDS = {"offline": ("s", "a", "s_next"), "expert": ("s", "a")}
 
@@ -16,9 +14,7 @@ def save_dataset(path, arrays: dict, meta: dict) -> Path:
     """Write ``arrays`` to PATH.npz and ``meta`` to PATH.json, each atomically."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **{k: np.ascontiguousarray(v, dtype=np.float32) for k, v in arrays.items()})
-    os.replace(tmp, path.with_suffix(".npz"))
+    save_npz_atomic(path.with_suffix(".npz"), {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in arrays.items()})
     write_json_atomic(path.with_suffix(".json"), meta)
     return path.with_suffix(".npz")
 
@@ -30,8 +26,11 @@ def load_dataset(path, kind: str, obs_dim: int, act_dim: int) -> dict:
         raise ValueError(f"kind must be one of {list(FIELDS)}, got {kind!r}")
     if not path.exists():
         raise FileNotFoundError(f"dataset {path} does not exist")
-    with np.load(path, allow_pickle=False) as z:
-        data = {k: z[k] for k in z.files}
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as e:  # truncated, not a zip, a damaged member
+        raise ValueError(f"{path}: cannot be read as npz ({type(e).__name__}: {e}); make it again") from None
     dims = {"s": obs_dim, "a": act_dim, "s_next": obs_dim}
     n = None
     for f in FIELDS[kind]:
@@ -50,5 +49,5 @@ def load_dataset(path, kind: str, obs_dim: int, act_dim: int) -> dict:
     if n == 0:
         raise ValueError(f"{path}: the dataset is empty")
     meta_path = path.with_suffix(".json")
-    data["meta"] = json.loads(meta_path.read_text()) if meta_path.exists() else {}
+    data["meta"] = read_json(meta_path, "dataset sidecar") if meta_path.exists() else {}
     return data

@@ -18,7 +18,7 @@ every fit, the NPG step has no state).
 from __future__ import annotations
 
 import csv
-import json
+import io
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -32,7 +32,8 @@ from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction, policy_upda
 from .models import DynamicsEnsemble
 from .penalties import EnsembleDiscrepancy, SigmaPenalty
 from .rollouts import Batch, CalibratedModelEnv, ModelEnv, clip_action, concat, rollout
-from .utils import atomic_torch_save, write_json_atomic
+from .io import (FileCheckError, atomic_torch_save, load_state_checked, load_torch, read_json,
+                 write_json_atomic, write_text_atomic)
 
 
 @dataclass
@@ -152,14 +153,26 @@ class Milo:
         path = self._ckpt_path()
         if path is None or not path.exists():
             return False
-        state = torch.load(path, weights_only=True)
-        self.policy.load_state_dict(state["policy"])
-        self.value.load_state_dict(state["value"])
+        fix = f"delete {self.out_dir} to start the run over"
+        state = load_torch(path, "checkpoint", fix)
+        for k in ("policy", "value", "generator", "iteration"):
+            if k not in state:
+                raise FileCheckError(f"checkpoint {path}: entry {k!r} is missing; {fix}")
+        load_state_checked(self.policy, state["policy"], path, "checkpoint (policy)")
+        load_state_checked(self.value, state["value"], path, "checkpoint (value function)")
         self.gen.set_state(state["generator"])
         self.iteration = int(state["iteration"])
-        if self.iteration > self.cfg.iterations:
+        if not 0 <= self.iteration <= self.cfg.iterations:
             raise ValueError(f"{path} is at iteration {self.iteration}, beyond this run's {self.cfg.iterations}")
-        self.history = json.loads((self.out_dir / "history.json").read_text())["history"][: self.iteration]
+        # the curve travels inside the checkpoint: one file, one commit (history.json is a copy)
+        history = state.get("history")
+        if history is None:      # a checkpoint written before the curve moved inside it
+            history = read_json(self.out_dir / "history.json", "run history", fix).get("history", [])
+        if not isinstance(history, list) or len(history) < self.iteration:
+            n = len(history) if isinstance(history, list) else history
+            raise FileCheckError(f"checkpoint {path} is at iteration {self.iteration} but its curve has {n} "
+                                 f"rows; {fix}")
+        self.history = history[: self.iteration]
         return True
 
     def checkpoint(self) -> None:
@@ -167,14 +180,16 @@ class Milo:
             return
         self.out_dir.mkdir(parents=True, exist_ok=True)
         atomic_torch_save({"policy": self.policy.state_dict(), "value": self.value.state_dict(),
-                            "generator": self.gen.get_state(), "iteration": self.iteration},
-                           self._ckpt_path())
+                           "generator": self.gen.get_state(), "iteration": self.iteration,
+                           "history": self.history}, self._ckpt_path())
+        # readable copies of the curve, each replaced whole (the checkpoint above is the record)
         write_json_atomic(self.out_dir / "history.json", {"config": asdict(self.cfg), "history": self.history})
-        with open(self.out_dir / "history.csv", "w", newline="") as fh:   # rewritten whole: never torn
-            if self.history:
-                w = csv.DictWriter(fh, fieldnames=list(self.history[0]))
-                w.writeheader()
-                w.writerows(self.history)
+        buf = io.StringIO()
+        if self.history:
+            w = csv.DictWriter(buf, fieldnames=list(self.history[0]))
+            w.writeheader()
+            w.writerows(self.history)
+        write_text_atomic(self.out_dir / "history.csv", buf.getvalue())
 
     # the loop ----------------------------------------------------------------------
     def start_states(self, n: int) -> torch.Tensor:

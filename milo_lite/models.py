@@ -484,20 +484,32 @@ def holdout_mse(model: DynamicsEnsemble, s, a, s_next) -> np.ndarray:
 
 
 def save_ensemble(model: DynamicsEnsemble, path) -> None:
-    """Weights (torch state dict, loadable with weights_only=True) and the architecture as JSON."""
-    from .utils import atomic_torch_save, write_json_atomic
-    path = atomic_torch_save(model.state_dict(), path)
+    """Weights (torch state dict, loadable with weights_only=True) and the architecture as JSON.
+    The JSON is written first: the weights file, written last, is what marks the pair complete."""
+    from pathlib import Path
+    from .io import atomic_torch_save, write_json_atomic
+    path = Path(path)
     write_json_atomic(path.with_suffix(".json"), model.config())
+    atomic_torch_save(model.state_dict(), path)
 
 
 def load_ensemble(path, device=None) -> DynamicsEnsemble:
-    """The ensemble written by :func:`save_ensemble` (no pickle: weights_only=True)."""
-    import json
+    """The ensemble written by :func:`save_ensemble` (no pickle: weights_only=True), checked: the
+    architecture's fields and sizes, finite weights of the declared shapes."""
     from pathlib import Path
+    from .io import FileCheckError, check_sizes, field, load_state_checked, load_torch, read_json
     path = Path(path)
     if not path.exists() or not path.with_suffix(".json").exists():
         raise FileNotFoundError(f"ensemble {path} (and {path.with_suffix('.json')}) not found")
-    cfg = json.loads(path.with_suffix(".json").read_text())
-    model = DynamicsEnsemble(cfg["obs_dim"], cfg["act_dim"], cfg["n_members"], cfg["hidden"], cfg["member_seeds"])
-    model.load_state_dict(torch.load(path, weights_only=True, map_location=device))
+    side = path.with_suffix(".json")
+    cfg = read_json(side, "ensemble architecture", "delete the ensemble to fit it again")
+    dims = [field(cfg, k, "count", side, "ensemble architecture") for k in ("obs_dim", "act_dim", "n_members")]
+    check_sizes(dims + list(field(cfg, "hidden", list, side, "ensemble architecture")), side,
+                "ensemble architecture", "sizes")
+    seeds = field(cfg, "member_seeds", list, side, "ensemble architecture")
+    if len(seeds) != cfg["n_members"] or not all(isinstance(x, int) and x >= 0 for x in seeds):
+        raise FileCheckError(f"ensemble architecture {side}: member_seeds {seeds!r:.80} is not "
+                             f"{cfg['n_members']} non-negative integers")
+    model = DynamicsEnsemble(cfg["obs_dim"], cfg["act_dim"], cfg["n_members"], cfg["hidden"], seeds)
+    load_state_checked(model, load_torch(path, "ensemble", "delete it to fit it again"), path, "ensemble")
     return model.to(device) if device is not None else model

@@ -14,8 +14,6 @@ versions).
 from __future__ import annotations
 
 import hashlib
-import json
-import os
 import warnings
 from pathlib import Path
 
@@ -24,7 +22,8 @@ import torch
 
 from .data_policies import DataPolicy
 from .envs import get_task, make
-from .utils import write_json_atomic
+from .checks import integer
+from .io import MAX_ROWS, MAX_SEED, FileCheckError, file_lock, read_json, save_npz_atomic, write_json_atomic
 
 FLOAT_FIELDS = ("s", "a", "s_next", "r")
 BOOL_FIELDS = ("terminated", "truncated")
@@ -150,20 +149,67 @@ def array_digest(arrays: dict) -> dict:
 
 
 def save(path, arrays: dict, meta: dict) -> Path:
-    """PATH.npz (no pickle) and PATH.json, each written atomically; the sidecar gets the digests."""
+    """PATH.npz (no pickle) and PATH.json, each written atomically; the sidecar gets the digests.
+    (A kill between the two leaves a sidecar whose digests do not match: ``load`` refuses the pair
+    and ``make_datasets`` makes it again.)"""
     path = Path(path).with_suffix("")
-    path.parent.mkdir(parents=True, exist_ok=True)
     data = {f: arrays[f] for f in FIELDS}
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **data)
-    os.replace(tmp, path.with_suffix(".npz"))
+    save_npz_atomic(path.with_suffix(".npz"), data)
     write_json_atomic(path.with_suffix(".json"), {**meta, "n_transitions": int(len(data["s"])),
                                                   "sha256": array_digest(data)})
     return path.with_suffix(".npz")
 
 
+def validate(data: dict, task: str, where="dataset") -> int:
+    """Check the arrays of a dataset for ``task`` (fields, dtypes, shapes, finiteness, actions inside
+    the action box, whole episodes, s' == next s); returns the row count. Errors name ``where``."""
+    from .envs import action_bounds
+    spec = get_task(task)
+    dims = {"s": spec.obs_dim, "a": spec.act_dim, "s_next": spec.obs_dim}
+    n = None
+    for f in FIELDS:
+        if f not in data:
+            raise DatasetError(f"{where}: field {f!r} is missing (has {sorted(data)})")
+        x = np.asarray(data[f])
+        if x.ndim == 0:
+            raise DatasetError(f"{where}: field {f!r} is a scalar, expected an array of rows")
+        want = np.float32 if f in FLOAT_FIELDS else np.bool_
+        if x.dtype != want:
+            raise DatasetError(f"{where}: field {f!r} has dtype {x.dtype}, expected {np.dtype(want)}")
+        shape = (n if n is not None else x.shape[0],) + ((dims[f],) if f in dims else ())
+        if x.shape != shape:
+            what = f"(N, {dims[f]})" if f in dims else "(N,)"
+            raise DatasetError(f"{where}: field {f!r} has shape {x.shape}, expected {what} with N = "
+                               f"{shape[0]} for task {spec.name}")
+        if f in FLOAT_FIELDS and not np.isfinite(x).all():
+            bad = int((~np.isfinite(x)).any(axis=tuple(range(1, x.ndim))).argmax())
+            raise DatasetError(f"{where}: field {f!r} has NaN or infinite entries (first at row {bad})")
+        n = x.shape[0]
+    if n == 0:
+        raise DatasetError(f"{where}: the dataset is empty")
+    low, high = action_bounds(spec)
+    out = (data["a"] < low - 1e-5) | (data["a"] > high + 1e-5)
+    if out.any():
+        row = int(out.any(1).argmax())
+        raise DatasetError(f"{where}: field 'a' leaves the action box [{low}, {high}] of {spec.name} "
+                           f"(first at row {row}: {data['a'][row].max():.4g} / {data['a'][row].min():.4g})")
+    ends = data["terminated"] | data["truncated"]
+    if not ends[-1]:
+        raise DatasetError(f"{where}: the last row does not end an episode (file truncated, or a partial "
+                           f"episode at the end: mark its last row truncated)")
+    inside = ~ends[:-1]
+    if not np.array_equal(data["s_next"][:-1][inside], data["s"][1:][inside]):
+        row = int(np.flatnonzero(inside & (data["s_next"][:-1] != data["s"][1:]).any(1))[0])
+        raise DatasetError(f"{where}: s_next[{row}] != s[{row + 1}] inside an episode (rows reordered or damaged)")
+    return n
+
+
 def load(path, task: str, check_digest: bool = True) -> dict:
-    """Load and validate a dataset for ``task``; a clear DatasetError names the file and field."""
+    """Load and validate a dataset for ``task``; a clear DatasetError names the file and field.
+
+    The sidecar PATH.json must hold the task, the row count and the sha256 of every array, and the
+    arrays must match them; ``check_digest=False`` is the explicit opt-out (for a file edited on
+    purpose), and skips only the digests."""
     spec = get_task(task)
     npz = Path(path).with_suffix(".npz")
     if not npz.exists():
@@ -175,46 +221,28 @@ def load(path, task: str, check_digest: bool = True) -> dict:
         raise DatasetError(f"{npz}: cannot be read as npz ({type(e).__name__}: {e})") from None
     except Exception as e:  # zipfile.BadZipFile, CRC errors in a damaged member
         raise DatasetError(f"{npz}: damaged file ({type(e).__name__}: {e})") from None
-    dims = {"s": spec.obs_dim, "a": spec.act_dim, "s_next": spec.obs_dim}
-    n = None
-    for f in FIELDS:
-        if f not in data:
-            raise DatasetError(f"{npz}: field {f!r} is missing (has {sorted(data)})")
-        x = data[f]
-        if x.ndim == 0:
-            raise DatasetError(f"{npz}: field {f!r} is a scalar, expected an array of rows")
-        want = np.float32 if f in FLOAT_FIELDS else np.bool_
-        if x.dtype != want:
-            raise DatasetError(f"{npz}: field {f!r} has dtype {x.dtype}, expected {np.dtype(want)}")
-        shape = (n if n is not None else x.shape[0],) + ((dims[f],) if f in dims else ())
-        if x.shape != shape:
-            what = f"(N, {dims[f]})" if f in dims else "(N,)"
-            raise DatasetError(f"{npz}: field {f!r} has shape {x.shape}, expected {what} with N = "
-                               f"{shape[0]} for task {spec.name}")
-        if f in FLOAT_FIELDS and not np.isfinite(x).all():
-            bad = int((~np.isfinite(x)).any(axis=tuple(range(1, x.ndim))).argmax())
-            raise DatasetError(f"{npz}: field {f!r} has NaN or infinite entries (first at row {bad})")
-        n = x.shape[0]
-    if n == 0:
-        raise DatasetError(f"{npz}: the dataset is empty")
-    ends = data["terminated"] | data["truncated"]
-    if not ends[-1]:
-        raise DatasetError(f"{npz}: the last row does not end an episode (file truncated?)")
-    inside = ~ends[:-1]
-    if not np.array_equal(data["s_next"][:-1][inside], data["s"][1:][inside]):
-        row = int(np.flatnonzero(inside & (data["s_next"][:-1] != data["s"][1:]).any(1))[0])
-        raise DatasetError(f"{npz}: s_next[{row}] != s[{row + 1}] inside an episode (rows reordered or damaged)")
+    n = validate(data, spec.name, str(npz))
     side = npz.with_suffix(".json")
+    fix = "make it again with data_scripts/make_datasets.py"
     try:
-        meta = json.loads(side.read_text()) if side.exists() else {}
-    except json.JSONDecodeError as e:
-        raise DatasetError(f"{side}: sidecar is not valid JSON ({e})") from None
+        meta = read_json(side, "dataset sidecar", fix)
+    except FileNotFoundError:
+        raise DatasetError(f"{npz}: its sidecar {side.name} is missing, so nothing vouches for the arrays; "
+                           f"{fix}") from None
+    except FileCheckError as e:
+        raise DatasetError(str(e)) from None
     if meta.get("task", spec.name) != spec.name:
         raise DatasetError(f"{side}: task is {meta['task']!r}, expected {spec.name!r}")
-    if check_digest and "sha256" in meta:
+    if "n_transitions" in meta and meta["n_transitions"] != n:
+        raise DatasetError(f"{side}: n_transitions is {meta['n_transitions']!r}, but {npz.name} has {n} rows")
+    if check_digest:
+        digests = meta.get("sha256")
+        if not isinstance(digests, dict):
+            raise DatasetError(f"{side}: no sha256 digests (field 'sha256'), so the arrays cannot be checked; "
+                               f"{fix}, or load with check_digest=False")
         got = array_digest({f: data[f] for f in FIELDS})
         for f in FIELDS:
-            if meta["sha256"].get(f) != got[f]:
+            if digests.get(f) != got[f]:
                 raise DatasetError(f"{npz}: field {f!r} does not match the sha256 in {side.name}")
     data["meta"] = meta
     return data
@@ -237,6 +265,7 @@ def subsample_pairs(data: dict, n: int, rng: np.random.Generator) -> tuple[np.nd
 
 OFFLINE_SIZE = {"smoke": 10_000, "cpu": 1_000_000, "paper": 1_000_000}
 EXPERT_EPISODES = 100
+MAX_EXPERT_EPISODES = 10_000
 OFFLINE_POLICIES = ("behaviour_50", "behaviour_25", "random")
 # a separate seed stream per file, so no two files share an episode
 STREAM = {"expert_pool": 0, "offline_behaviour_50": 1, "offline_behaviour_25": 2, "offline_random": 3}
@@ -253,9 +282,8 @@ def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, off
 
     A file whose sidecar says it was made from the same policy file, seed and size is reused
     (after validation); anything else is regenerated."""
-    from .data_policies import load_policies, load_policy
-    from .utils import command_line, cpu_info, versions
-    import time
+    from .data_policies import load_policies
+    from .utils import cpu_info
     spec = get_task(task)
     data_dir = Path(data_dir)
     meta_pol = load_policies(spec.name, data_dir)
@@ -264,8 +292,25 @@ def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, off
     # differently: a file made on it is made again here, never reused
     info = cpu_info()
     cpu_path = {k: info.get(k) for k in ("vendor_id", "cpu_family", "model_number", "torch_capability", "env")}
-    jobs = [("expert_pool", "expert", {"n_episodes": expert_episodes or EXPERT_EPISODES})]
-    jobs += [(f"offline_{p}", p, {"n_transitions": offline_size or OFFLINE_SIZE[preset]}) for p in OFFLINE_POLICIES]
+    if preset not in OFFLINE_SIZE:
+        raise ValueError(f"preset must be one of {list(OFFLINE_SIZE)}, got {preset!r}")
+    # sizes are checked before anything runs: 0 is not "the default", 1e12 rows is not a dataset
+    integer(offline_size, "offline_size", 1, MAX_ROWS, none_ok=True)
+    integer(expert_episodes, "expert_episodes", 1, MAX_EXPERT_EPISODES, none_ok=True)
+    integer(seed, "seed", 0, MAX_SEED // 10 - 1)
+    n_exp = EXPERT_EPISODES if expert_episodes is None else expert_episodes
+    n_off = OFFLINE_SIZE[preset] if offline_size is None else offline_size
+    jobs = [("expert_pool", "expert", {"n_episodes": n_exp})]
+    jobs += [(f"offline_{p}", p, {"n_transitions": n_off}) for p in OFFLINE_POLICIES]
+    out.mkdir(parents=True, exist_ok=True)
+    with file_lock(out / ".make_datasets"):    # two runs on one folder take turns (the second reuses)
+        return _make_files(spec, preset, seed, data_dir, out, jobs, meta_pol, cpu_path, reuse, progress, command)
+
+
+def _make_files(spec, preset, seed, data_dir, out, jobs, meta_pol, cpu_path, reuse, progress, command):
+    from .data_policies import load_policy
+    from .utils import command_line, versions
+    import time
     written = {}
     for fname, pname, size in jobs:
         entry = meta_pol["policies"][pname]
@@ -276,12 +321,12 @@ def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, off
         side = out / f"{fname}.json"
         if reuse and side.exists() and (out / f"{fname}.npz").exists():
             try:
-                old = json.loads(side.read_text())
+                old = read_json(side, "dataset sidecar")
                 if all(old.get(k) == v for k, v in key.items()):
                     load(out / fname, spec.name)
                     written[fname] = out / f"{fname}.npz"
                     continue
-            except (DatasetError, json.JSONDecodeError) as e:   # damaged: make it again
+            except (ValueError, OSError) as e:   # damaged in any way (DatasetError, FileCheckError, ...): make it again
                 warnings.warn(f"regenerating {out / fname}: {e}")
         t0 = time.time()
         data = collect(spec.name, load_policy(spec.name, pname, data_dir), file_seed, progress=progress, **size)
@@ -339,6 +384,7 @@ def to_minari(data: dict, dataset_id: str, task: str, **info):
     from minari.data_collector import EpisodeBuffer
 
     spec = get_task(task)
+    validate(data, spec.name, f"to_minari({dataset_id!r})")   # what load would refuse is not exported
     env = make(spec)
     obs_space = gym.spaces.Box(-np.inf, np.inf, (spec.obs_dim,), np.float32)
     act_space = gym.spaces.Box(env.action_space.low, env.action_space.high, dtype=np.float32)
@@ -358,17 +404,37 @@ def to_minari(data: dict, dataset_id: str, task: str, **info):
             author=info.get("author", "milo_lite"), data_format=info.get("data_format", "hdf5"))
 
 
-def from_minari(dataset_id: str) -> dict:
-    """Read a Minari dataset back into the npz layout (FIELDS)."""
+def from_minari(dataset_id: str, task: str | None = None) -> dict:
+    """Read a Minari dataset back into the npz layout (FIELDS), validated as ``load`` validates a file.
+
+    With ``task``, the dataset's observation and action spaces must be that task's. An episode whose
+    last step is neither terminated nor truncated (a partial one) keeps every row and is marked
+    truncated there, as ``collect`` marks a cut episode."""
     import minari
     ds = minari.load_dataset(dataset_id)
+    where = f"Minari dataset {dataset_id!r}"
+    if task is not None:
+        spec = get_task(task)
+        shapes = (getattr(ds.observation_space, "shape", None), getattr(ds.action_space, "shape", None))
+        if shapes != ((spec.obs_dim,), (spec.act_dim,)):
+            raise DatasetError(f"{where}: observation/action spaces have shapes {shapes}, expected "
+                               f"(({spec.obs_dim},), ({spec.act_dim},)) for task {spec.name}")
     cols = {f: [] for f in FIELDS}
     for ep in ds.iterate_episodes():
         obs = np.asarray(ep.observations)
+        trunc = np.asarray(ep.truncations, dtype=bool).copy()
+        term = np.asarray(ep.terminations, dtype=bool)
+        if len(trunc) and not (term[-1] or trunc[-1]):
+            trunc[-1] = True
         cols["s"].append(obs[:-1]), cols["s_next"].append(obs[1:])
         cols["a"].append(np.asarray(ep.actions)), cols["r"].append(np.asarray(ep.rewards))
-        cols["terminated"].append(np.asarray(ep.terminations)), cols["truncated"].append(np.asarray(ep.truncations))
-    return {f: np.concatenate(cols[f]).astype(np.float32 if f in FLOAT_FIELDS else bool) for f in FIELDS}
+        cols["terminated"].append(term), cols["truncated"].append(trunc)
+    if not cols["s"]:
+        raise DatasetError(f"{where}: holds no episodes")
+    out = {f: np.concatenate(cols[f]).astype(np.float32 if f in FLOAT_FIELDS else bool) for f in FIELDS}
+    if task is not None:
+        validate(out, task, where)
+    return out
 
 
 def policy_fn(policy: DataPolicy, seed: int = 0):

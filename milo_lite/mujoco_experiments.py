@@ -10,6 +10,8 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+import warnings
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -18,14 +20,16 @@ import torch
 
 from . import mujoco_data
 from .bc import BCConfig, behaviour_cloning
+from .checks import integer, number_in
 from .envs import action_bounds, get_task, make, termination_fn
+from .io import MAX_ROWS, FileCheckError, file_lock, load_state_checked, load_torch, read_json, write_json_atomic
 from .milo import Milo, MiloConfig
 from .mmd import check_lambda
 from .models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ensemble, precision_override,
                      resolve_precision, save_ensemble, use_master_weights)
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
 from .presets import get_preset
-from .utils import read_json, torch_threads, write_json_atomic
+from .utils import torch_threads
 from .valuedice import ValueDiceConfig, valuedice
 
 METHODS = ("milo", "milo_no_penalty", "bc_expert", "bc_offline_expert", "valuedice")
@@ -134,6 +138,9 @@ PAPER_COVERAGE = {"Hopper": (0.95, 0.66, 0.42), "Walker2d": (0.72, 0.27, 0.23), 
                   "Ant": (1.02, 0.99, 0.21), "Humanoid": (0.88, 0.72, 0.08)}
 
 
+MAX_SAMPLES_PER_ITER = 1_000_000   # model steps in one iteration (the paper: 40 000): about 1.6 GB on Humanoid
+
+
 def variant_config(task: str, preset: str | None, offline: str = "main", n_expert: int | None = None,
                    expert_trajectories: int = 0, max_kl: float | None = None,
                    lambda_penalty: float | None = None, reset_starts: float | None = None,
@@ -148,9 +155,14 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
         raise ValueError(f"rff_kind must be 'gaussian' or 'uniform', got {rff_kind!r}")
     if lambda_penalty is not None:
         check_lambda(lambda_penalty)     # before an ensemble fit, not after it
+    # every budget is bounded here, before any data is read or any ensemble fitted
+    number_in(max_kl, "max_kl", 0.0, 10.0, lo_open=True, none_ok=True)
+    integer(n_expert, "n_expert", 1, MAX_ROWS, none_ok=True)
+    integer(expert_trajectories, "expert_trajectories", 0, mujoco_data.MAX_EXPERT_EPISODES)
+    for name, value, hi in (("ensemble_epochs", ensemble_epochs, 100_000), ("iterations", iterations, 1_000_000),
+                            ("samples_per_iter", samples_per_iter, MAX_SAMPLES_PER_ITER)):
+        integer(value, name, 1, hi, none_ok=True)
     if max_kl is not None and max_kl != cfg.npg.max_kl:
-        if not max_kl > 0:
-            raise ValueError(f"max_kl must be > 0, got {max_kl}")
         cfg = replace(cfg, npg=replace(cfg.npg, max_kl=float(max_kl)))
     if offline != "main" and offline not in OFFLINE_LEVELS:
         raise ValueError(f"offline must be 'main' or one of {OFFLINE_LEVELS}, got {offline!r}")
@@ -158,12 +170,8 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
     if offline != "main" and offline != main_offline(task):
         parts.append(f"offline_{offline.replace('behaviour_', 'b')}")
     if n_expert is not None and n_expert != cfg.n_expert:
-        if n_expert < 1:
-            raise ValueError(f"n_expert must be >= 1, got {n_expert}")
         parts.append(f"expert_pairs{n_expert}")
     if expert_trajectories:
-        if expert_trajectories < 0:
-            raise ValueError(f"expert_trajectories must be >= 0, got {expert_trajectories}")
         parts.append(f"expert_traj{expert_trajectories}")
     if max_kl is not None and max_kl != base.npg.max_kl:
         parts.append(f"max_kl{max_kl:g}")
@@ -177,8 +185,6 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
                                 ("iterations", iterations, "iterations"),
                                 ("samples_per_iter", samples_per_iter, "samples")):
         if value is not None and value != getattr(base, name):
-            if value < 1:
-                raise ValueError(f"{name} must be >= 1, got {value}")
             cfg = replace(cfg, **{name: int(value)})
             parts.append(f"{prefix}{value}")
     if fill_samples and not base.fill_samples:
@@ -224,7 +230,7 @@ def penalty_weight(task: str, cfg: ReproConfig) -> float:
 def policy_hidden(method: str, cfg) -> tuple:
     """Hidden sizes of a method's policy (ValueDICE keeps the original's larger actor), from a
     ReproConfig or its dict as stored in a result file."""
-    name = "valuedice_hidden" if method == "valuedice" else "policy_hidden"
+    name = policy_hidden_field(method)
     return tuple(cfg[name] if isinstance(cfg, dict) else getattr(cfg, name))
 
 
@@ -247,6 +253,9 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
     rng = np.random.default_rng([seed, 7])
     if cfg.expert_trajectories > 0:
         eps = mujoco_data.episodes(pool)
+        if cfg.expert_trajectories > len(eps):
+            raise ValueError(f"expert_trajectories is {cfg.expert_trajectories}, but the expert pool of "
+                             f"{spec.name} ({preset}) holds {len(eps)} episodes")
         pick = rng.choice(len(eps), cfg.expert_trajectories, replace=False)
         idx = np.concatenate([np.arange(eps[i].start, eps[i].stop) for i in sorted(pick)])
         bc_idx = idx
@@ -275,26 +284,42 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"ensemble_{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"
-    if not need_model:
-        pass
-    elif path is not None and path.exists():
-        ens = load_ensemble(path, device)
-        fit_info = json.loads(path.with_suffix(".fit.json").read_text())
-    else:
-        t0 = time.time()
-        ens = fresh
-        rep = fit_ensemble(ens, offline["s"], offline["a"], offline["s_next"], replace(fit_cfg, progress=progress))
-        fit_info = {"best_epoch": rep.best_epoch, "best_holdout_mse": rep.best_holdout_mse,
-                    "wall_s": time.time() - t0, "key": json.loads(key)}
-        if path is not None:
-            save_ensemble(ens, path)
-            write_json_atomic(path.with_suffix(".fit.json"), fit_info)
+    if need_model:
+        # two runs of one seed (variants side by side) fit the shared entry once: the second waits
+        with (file_lock(path) if path is not None else nullcontext()):
+            ens, fit_info = _cached_ensemble(path, key, device)
+            if ens is None:
+                t0 = time.time()
+                ens = fresh
+                rep = fit_ensemble(ens, offline["s"], offline["a"], offline["s_next"],
+                                   replace(fit_cfg, progress=progress))
+                fit_info = {"best_epoch": rep.best_epoch, "best_holdout_mse": rep.best_holdout_mse,
+                            "wall_s": time.time() - t0, "key": json.loads(key)}
+                if path is not None:   # the fit record first, the weights last: the weights mark it whole
+                    write_json_atomic(path.with_suffix(".fit.json"), fit_info)
+                    save_ensemble(ens, path)
     # the digests of both files this seed reads (BC and ValueDICE have no ensemble key to hold them)
     data_sha256 = {"expert_pool": pool["meta"].get("sha256"), f"offline_{level}": off["meta"].get("sha256")}
     return {"task": spec.name, "offline": offline, "offline_level": level, "expert": expert, "key": key,
             "data_sha256": data_sha256,
             "expert_bc": expert_bc, "ensemble": ens, "fit": fit_info, "pool": pool,
             "pool_return": float(np.mean(pool["meta"]["episode_returns"]))}
+
+
+def _cached_ensemble(path, key: str, device):
+    """(ensemble, fit record) of a complete cache entry, or (None, None) to fit one: a damaged or
+    half-written entry (weights without their JSON, a torn file, another key) is refitted, with a
+    warning, not left to fail every later run."""
+    if path is None or not path.exists():
+        return None, None
+    try:
+        fit_info = read_json(path.with_suffix(".fit.json"), "ensemble fit record")
+        if fit_info.get("key") != json.loads(key):
+            raise FileCheckError(f"ensemble fit record {path.with_suffix('.fit.json')} holds another key")
+        return load_ensemble(path, device), fit_info
+    except (ValueError, OSError) as e:
+        warnings.warn(f"refitting the cached ensemble {path}: {e}", RuntimeWarning)
+        return None, None
 
 
 def real_episodes(task: str, policy: GaussianPolicy, n: int, seed: int = EVAL_SEED, record: bool = False) -> dict:
@@ -444,7 +469,8 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir
         run_key = json.loads(json.dumps({"data": json.loads(prep["key"]), "config": asdict(cfg),
                                          "use_penalty": use_penalty, "lambda_penalty": lam}))
         key_file = out_dir / "run_key.json"
-        if key_file.exists() and not resumable(json.loads(key_file.read_text()), run_key):
+        if key_file.exists() and not resumable(read_json(key_file, "run key", f"delete {out_dir} to start over"),
+                                                run_key):
             raise ValueError(f"{out_dir} holds a checkpoint of another configuration, other data or more "
                              f"iterations than {cfg.iterations}; delete it to start over")
         write_json_atomic(key_file, run_key)
@@ -511,16 +537,50 @@ def policy_file(result_file) -> Path:
     return p.with_name(p.stem + ".policy.pt")
 
 
+def read_result(result_file) -> dict:
+    """A result file written by ``reproduce.py run``, checked: every field the scripts and chapters
+    read is there, of its type, and the final scores are finite numbers."""
+    from .io import check_sizes, field as need
+    path, what = Path(result_file), "result file"
+    res = read_json(path, what, "rerun the command it holds")
+    task = need(res, "task", str, path, what)
+    try:
+        get_task(task)
+    except ValueError as e:
+        raise FileCheckError(f"{what} {path}: {e}") from None
+    if need(res, "method", str, path, what) not in METHODS:
+        raise FileCheckError(f"{what} {path}: method is {res['method']!r}, expected one of {METHODS}")
+    seed = need(res, "seed", int, path, what)
+    if isinstance(seed, bool) or seed < 0:
+        raise FileCheckError(f"{what} {path}: seed is {seed!r}, expected an integer >= 0")
+    cfg = need(res, "config", dict, path, what)
+    check_sizes(need(cfg, policy_hidden_field(res["method"]), list, path, f"{what} config in"), path, what,
+                policy_hidden_field(res["method"]))
+    final = need(res, "final", dict, path, what)
+    for k in ("return_mean", "normalized", "normalized_random"):
+        need(final, k, "number", path, f"{what} (final)")
+    if not isinstance(res.get("curve", []), list):
+        raise FileCheckError(f"{what} {path}: field 'curve' is {type(res['curve']).__name__}, expected a list")
+    return res
+
+
+def policy_hidden_field(method: str) -> str:
+    return "valuedice_hidden" if method == "valuedice" else "policy_hidden"
+
+
 def load_result_policy(result_file, result: dict | None = None) -> GaussianPolicy:
-    """The final (last-iterate) policy stored beside ``result_file`` (weights_only=True, no pickle)."""
-    result = result or read_json(result_file)
+    """The final (last-iterate) policy stored beside ``result_file`` (weights_only=True, no pickle),
+    checked: finite weights of the shapes the result's task and configuration give."""
+    result = result or read_result(result_file)
     hidden = policy_hidden(result["method"], result["config"])
     spec = get_task(result["task"])
     pol = GaussianPolicy(spec.obs_dim, spec.act_dim, hidden)
     path = policy_file(result_file)
     if not path.exists():
         raise FileNotFoundError(f"policy {path} of result {result_file} not found")
-    pol.load_state_dict(torch.load(path, weights_only=True))
+    fix = f"rerun the command in {Path(result_file).name}"
+    load_state_checked(pol, load_torch(path, f"final policy of {spec.name} {result['method']}", fix), path,
+                       f"final policy ({spec.name}, {result['method']})")
     return pol
 
 
@@ -528,6 +588,6 @@ def reevaluate_result(result_file) -> dict:
     """The stored final policy of ``result_file`` re-run as the run evaluated it: the same episodes
     and reset seed, on the thread count the file records. On the machine that made the file, its
     returns equal the file's ``final["returns"]``."""
-    result = read_json(result_file)   # names the file if it is missing or damaged
+    result = read_result(result_file)   # names the file if it is missing or damaged
     with torch_threads(result.get("threads")):
         return evaluate(result["task"], load_result_policy(result_file, result), result["config"]["eval_episodes"])

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import copy
-import json
 from pathlib import Path
 
 import torch
@@ -10,7 +9,7 @@ import torch
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction, policy_update
 from .pendulum import Pendulum, PendulumFeatures
 from .rollouts import rollout
-from .utils import atomic_torch_save
+from .io import FileCheckError, atomic_torch_save, field, load_state_checked, load_torch, read_json
 
 POLICY_KW = {"hidden": (32, 32)}
 
@@ -62,15 +61,21 @@ def load_policy(path) -> GaussianPolicy:
     if not path.exists():
         raise FileNotFoundError(f"policy file {path} does not exist: run data_scripts/pendulum_data.py policies")
     pol = new_policy()
-    pol.load_state_dict(torch.load(path, weights_only=True))
+    fix = "run data_scripts/pendulum_data.py policies"
+    load_state_checked(pol, load_torch(path, "pendulum policy", fix), path, "pendulum policy")
     return pol
 
 
 def load_policies(folder) -> dict:
     """{name: policy} for every entry of ``folder/policies.json``."""
     folder = Path(folder)
-    meta = json.loads((folder / "policies.json").read_text())
-    return {name: load_policy(folder / entry["file"]) for name, entry in meta["policies"].items()}
+    side = folder / "policies.json"
+    meta = read_json(side, "policy list", "run data_scripts/pendulum_data.py policies")
+    pols = field(meta, "policies", dict, side, "policy list")
+    for name, entry in pols.items():
+        if not isinstance(entry, dict) or not isinstance(entry.get("file"), str):
+            raise FileCheckError(f"policy list {side}: policy {name!r} has no 'file' string")
+    return {name: load_policy(folder / entry["file"]) for name, entry in pols.items()}
 
 
 @torch.no_grad()

@@ -4,13 +4,12 @@ Every number plotted here is read from a result file written by ``data_scripts/r
 """
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from . import style
-from .mujoco_experiments import METHODS
+from .mujoco_experiments import METHODS, read_result
 
 BASELINES = ("bc_expert", "bc_offline_expert", "valuedice")
 
@@ -22,7 +21,7 @@ def load_results(folder) -> dict:
     for m in METHODS:
         files = sorted(folder.glob(f"{m}_seed*.json"), key=lambda f: int(f.stem.rsplit("seed", 1)[1]))
         if files:
-            out[m] = [json.loads(f.read_text()) for f in files]
+            out[m] = [read_result(f) for f in files]
     return out
 
 

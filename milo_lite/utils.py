@@ -1,12 +1,10 @@
-"""Seeding, provenance and atomic result files."""
+"""Seeding, provenance and thread counts (files are read and written through :mod:`milo_lite.io`)."""
 from __future__ import annotations
 
-import json
 import os
 import platform
 import random
 import sys
-import tempfile
 from contextlib import contextmanager
 from importlib import metadata
 from pathlib import Path
@@ -88,18 +86,6 @@ def command_line() -> str:
     return " ".join(["python"] + argv)
 
 
-def _to_builtin(x):
-    if isinstance(x, dict):
-        return {str(k): _to_builtin(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_to_builtin(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _to_builtin(x.tolist())
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
-
-
 @contextmanager
 def torch_threads(n: int | None):
     """Run the block with torch on ``n`` intra-op threads (None: unchanged), then restore the count.
@@ -116,42 +102,3 @@ def torch_threads(n: int | None):
         yield
     finally:
         torch.set_num_threads(before)
-
-
-def write_json_atomic(path, data: dict) -> Path:
-    """Write JSON to ``path`` via a temporary file and a rename: never a half-written file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(_to_builtin(data), fh, indent=2, allow_nan=True)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
-
-
-def atomic_torch_save(obj, path) -> Path:
-    """torch.save via a temporary file and a rename (tensors and dicts only: load with weights_only=True)."""
-    import torch
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-    return path
-
-
-def read_json(path) -> dict:
-    path = Path(path)
-    try:
-        with open(path) as fh:
-            return json.load(fh)
-    except FileNotFoundError:
-        raise FileNotFoundError(f"result file {path} does not exist") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"result file {path} is not valid JSON: {e}") from None

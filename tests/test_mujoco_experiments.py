@@ -218,7 +218,7 @@ def test_a_variant_reuses_the_seeds_ensemble(fake_hopper_data, tmp_path):
     cache = mx.ensemble_cache_dir(res, "Hopper", "smoke")
     before = sorted(p.name for p in cache.glob("ensemble_*"))
     subprocess.run(base + ["--max-kl", "0.02"], cwd=ROOT, check=True, capture_output=True)
-    assert sorted(p.name for p in cache.glob("ensemble_*")) == before and len(before) == 3   # .pt, .json, .fit.json
+    assert sorted(p.name for p in cache.glob("ensemble_*")) == before and len(before) == 4   # .pt, .json, .fit.json, .pt.lock
     a = json.loads((res / "Hopper" / "smoke" / "milo_seed0.json").read_text())
     b = json.loads((res / "Hopper" / "smoke" / "max_kl0.02" / "milo_seed0.json").read_text())
     assert a["ensemble_fit"] == b["ensemble_fit"] and b["config"]["npg"]["max_kl"] == 0.02

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from milo_lite import get_preset, seed_everything
-from milo_lite.utils import read_json, torch_threads, write_json_atomic
+from milo_lite.utils import torch_threads
+
+from milo_lite.io import read_json, write_json_atomic
 
 ROOT = Path(__file__).resolve().parents[1]
 

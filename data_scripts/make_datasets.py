@@ -47,9 +47,12 @@ def main(argv=None) -> dict:
     preset = get_preset(a.preset)
     out = {}
     for t in (list(TASKS) if a.task == "all" else [a.task]):
-        files = mujoco_data.make_datasets(t, preset, a.seed, a.data_dir, offline_size=a.offline_size,
-                                          expert_episodes=a.expert_episodes, reuse=not a.no_reuse,
-                                          progress=not a.no_progress)
+        try:
+            files = mujoco_data.make_datasets(t, preset, a.seed, a.data_dir, offline_size=a.offline_size,
+                                              expert_episodes=a.expert_episodes, reuse=not a.no_reuse,
+                                              progress=not a.no_progress)
+        except (ValueError, FileNotFoundError) as e:   # bad input: its message, not a traceback
+            raise SystemExit(f"make_datasets.py --task {t}: {e}") from None
         for name, f in files.items():
             m = mujoco_data.load(f, t)["meta"]
             r = m["episode_return_mean"]

@@ -219,7 +219,10 @@ def main(argv=None):
         q.add_argument("--results", default=str(ROOT / "results"))
         q.add_argument("--data-dir", default=str(ROOT / "data"))
     a = p.parse_args(argv)
-    return cmd_run(a) if a.cmd == "run" else cmd_summary(a)
+    try:
+        return cmd_run(a) if a.cmd == "run" else cmd_summary(a)
+    except (ValueError, FileNotFoundError, PermissionError) as e:   # bad input: its message, not a traceback
+        raise SystemExit(f"reproduce.py {a.cmd}: {e}") from None
 
 
 if __name__ == "__main__":

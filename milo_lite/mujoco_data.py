@@ -284,6 +284,12 @@ def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, off
     (after validation); anything else is regenerated."""
     from .data_policies import load_policies
     from .utils import cpu_info
+    if preset not in OFFLINE_SIZE:
+        raise ValueError(f"preset must be one of {list(OFFLINE_SIZE)}, got {preset!r}")
+    # sizes are checked before anything runs: 0 is not "the default", 1e12 rows is not a dataset
+    integer(offline_size, "offline_size", 1, MAX_ROWS, none_ok=True)
+    integer(expert_episodes, "expert_episodes", 1, MAX_EXPERT_EPISODES, none_ok=True)
+    integer(seed, "seed", 0, MAX_SEED // 10 - 1)
     spec = get_task(task)
     data_dir = Path(data_dir)
     meta_pol = load_policies(spec.name, data_dir)
@@ -292,12 +298,6 @@ def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, off
     # differently: a file made on it is made again here, never reused
     info = cpu_info()
     cpu_path = {k: info.get(k) for k in ("vendor_id", "cpu_family", "model_number", "torch_capability", "env")}
-    if preset not in OFFLINE_SIZE:
-        raise ValueError(f"preset must be one of {list(OFFLINE_SIZE)}, got {preset!r}")
-    # sizes are checked before anything runs: 0 is not "the default", 1e12 rows is not a dataset
-    integer(offline_size, "offline_size", 1, MAX_ROWS, none_ok=True)
-    integer(expert_episodes, "expert_episodes", 1, MAX_EXPERT_EPISODES, none_ok=True)
-    integer(seed, "seed", 0, MAX_SEED // 10 - 1)
     n_exp = EXPERT_EPISODES if expert_episodes is None else expert_episodes
     n_off = OFFLINE_SIZE[preset] if offline_size is None else offline_size
     jobs = [("expert_pool", "expert", {"n_episodes": n_exp})]

@@ -35,7 +35,6 @@ from milo_lite.utils import command_line, versions  # noqa: E402
 from milo_lite.io import write_json_atomic  # noqa: E402
 from reproduce import add_result_arguments, load_result_run  # noqa: E402  (this folder)
 
-KINDS = ("gaussian", "uniform")
 
 
 def cost_terms(loop, batch, lam: float, clip: str) -> dict:
@@ -64,7 +63,7 @@ def main(argv=None):
     lam = mx.penalty_weight(spec.name, cfg)
     value = ValueFunction(spec.obs_dim, cfg.value_hidden)   # never trained here
     loops = {}
-    for kind in KINDS:   # each kind's features as a run of that kind draws them; no BC warm start
+    for kind in mmd.RFF_KINDS:   # each kind's features as a run of that kind draws them; no BC warm start
         mcfg = replace(mx.milo_config(spec.name, replace(cfg, rff_kind=kind), a.seed, a.method == "milo"),
                        bc_warm_start=BCConfig(epochs=0), progress=False)
         loops[kind] = mx.milo_loop(prep, cfg, mcfg, policy, value)

@@ -35,6 +35,7 @@ import torch  # noqa: E402
 from milo_lite import seed_everything  # noqa: E402
 from milo_lite import mujoco_experiments as mx  # noqa: E402
 from milo_lite.envs import get_task  # noqa: E402
+from milo_lite.mmd import RFF_KINDS  # noqa: E402
 from milo_lite.presets import PRESETS, get_preset  # noqa: E402
 from milo_lite.utils import command_line, versions  # noqa: E402
 from milo_lite.checks import integer  # noqa: E402
@@ -74,7 +75,7 @@ def add_variant_arguments(q) -> None:
     q.add_argument("--state-norm", default=None, choices=mx.STATE_NORM_RULES,
                    help="end a model rollout at ||s|| >= 1e3 ('fixed', the default) or at twice the largest "
                         "expert-state norm ('expert', the authors); results go to <preset>/state_norm_expert/")
-    q.add_argument("--rff", default=None, choices=("gaussian", "uniform"),
+    q.add_argument("--rff", default=None, choices=RFF_KINDS,
                    help="MMD random-feature frequencies: 'gaussian' (the default, the paper's RBF kernel) or "
                         "'uniform' (the authors' code); results go to <preset>/rff_uniform/")
     q.add_argument("--tag", default=None,

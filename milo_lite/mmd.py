@@ -26,6 +26,10 @@ import torch
 from .checks import as_tensor, positive
 
 
+# frequencies W ~ N(0, I) / bw (an RBF kernel, the paper) or U[0, 1) / bw (the authors' code)
+RFF_KINDS = ("gaussian", "uniform")
+
+
 @dataclass
 class RandomFourierFeatures:
     """phi(x) = sqrt(2 / D) cos(W x + b), W: (D, d), b ~ U(-pi, pi)."""
@@ -46,7 +50,7 @@ class RandomFourierFeatures:
         elif kind == "uniform":
             W = torch.rand(n_features, dim, generator=generator, dtype=dtype) / bw
         else:
-            raise ValueError(f"kind must be 'gaussian' or 'uniform', got {kind!r}")
+            raise ValueError(f"kind must be one of {RFF_KINDS}, got {kind!r}")
         b = (torch.rand(n_features, generator=generator, dtype=dtype) * 2 - 1) * math.pi
         return cls(W.to(device), b.to(device), bw, kind)
 

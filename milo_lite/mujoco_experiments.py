@@ -24,7 +24,7 @@ from .checks import integer, number_in
 from .envs import action_bounds, get_task, make, termination_fn
 from .io import MAX_ROWS, FileCheckError, file_lock, load_state_checked, load_torch, read_json, write_json_atomic
 from .milo import Milo, MiloConfig
-from .mmd import check_lambda
+from .mmd import RFF_KINDS, check_lambda
 from .models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ensemble, precision_override,
                      resolve_precision, save_ensemble, use_master_weights)
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
@@ -151,8 +151,8 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
     cfg = base = config_for(task, preset)
     if state_norm is not None and state_norm not in STATE_NORM_RULES:
         raise ValueError(f"state_norm must be one of {STATE_NORM_RULES}, got {state_norm!r}")
-    if rff_kind is not None and rff_kind not in ("gaussian", "uniform"):
-        raise ValueError(f"rff_kind must be 'gaussian' or 'uniform', got {rff_kind!r}")
+    if rff_kind is not None and rff_kind not in RFF_KINDS:
+        raise ValueError(f"rff_kind must be one of {RFF_KINDS}, got {rff_kind!r}")
     if lambda_penalty is not None:
         check_lambda(lambda_penalty)     # before an ensemble fit, not after it
     # every budget is bounded here, before any data is read or any ensemble fitted

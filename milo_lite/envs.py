@@ -424,9 +424,8 @@ def save_video(frames: np.ndarray, path, fps: int | None = None, task: str | Tas
     path = Path(path)
     if path.suffix.lower() != ".gif":
         raise ValueError(f"save_video writes GIF files, got {path.name!r}")
-    path.parent.mkdir(parents=True, exist_ok=True)
+    from .io import atomic_path
     imgs = [Image.fromarray(f) for f in frames]
-    tmp = path.with_name(path.stem + ".tmp.gif")
-    imgs[0].save(tmp, save_all=True, append_images=imgs[1:], duration=round(1000 / fps), loop=0)
-    tmp.replace(path)
+    with atomic_path(path, ".tmp.gif") as tmp:
+        imgs[0].save(tmp, save_all=True, append_images=imgs[1:], duration=round(1000 / fps), loop=0)
     return path

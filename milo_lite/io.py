@@ -41,8 +41,9 @@ def _to_builtin(x):
 
 
 @contextmanager
-def _replace_via_temp(path: Path, suffix: str):
-    """Yield a unique temporary path beside ``path``; on success it replaces ``path``."""
+def atomic_path(path: Path, suffix: str):
+    """Yield a unique temporary path beside ``path`` (same folder, so the rename is atomic); when the
+    block ends without an error it replaces ``path``, otherwise it is removed."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
     os.close(fd)
@@ -58,7 +59,7 @@ def _replace_via_temp(path: Path, suffix: str):
 def write_json_atomic(path, data: dict) -> Path:
     """Write JSON to ``path`` via a temporary file and a rename: never a half-written file."""
     path = Path(path)
-    with _replace_via_temp(path, ".tmp") as tmp:
+    with atomic_path(path, ".tmp") as tmp:
         with open(tmp, "w") as fh:
             json.dump(_to_builtin(data), fh, indent=2, allow_nan=True)
             fh.write("\n")
@@ -67,7 +68,7 @@ def write_json_atomic(path, data: dict) -> Path:
 
 def write_text_atomic(path, text: str) -> Path:
     path = Path(path)
-    with _replace_via_temp(path, ".tmp") as tmp:
+    with atomic_path(path, ".tmp") as tmp:
         tmp.write_text(text)
     return path
 
@@ -76,7 +77,7 @@ def atomic_torch_save(obj, path) -> Path:
     """torch.save via a temporary file and a rename (tensors and dicts only: load with weights_only=True)."""
     import torch
     path = Path(path)
-    with _replace_via_temp(path, ".tmp") as tmp:
+    with atomic_path(path, ".tmp") as tmp:
         torch.save(obj, tmp)
     return path
 
@@ -84,7 +85,7 @@ def atomic_torch_save(obj, path) -> Path:
 def save_npz_atomic(path, arrays: dict) -> Path:
     """np.savez via a temporary file and a rename (no pickle: plain arrays only)."""
     path = Path(path)
-    with _replace_via_temp(path, ".tmp.npz") as tmp:
+    with atomic_path(path, ".tmp.npz") as tmp:
         np.savez(tmp, **arrays)
     return path
 

@@ -179,27 +179,26 @@ def cmd_summary(a) -> Path:
     if not any(folder.glob("*_seed*.json")):
         raise SystemExit(f"no result files (<method>_seed<K>.json) in {folder}: check --results, --preset "
                          f"and the variant options")
-    rows = {}
+    results, files = {}, {}
     for m in mx.METHODS:
-        files = sorted(folder.glob(f"{m}_seed*.json"))
-        if not files:
-            continue
-        res = [mx.read_result(f) for f in files]
-        sc = np.array([r["final"]["normalized"] for r in res])
-        sr = np.array([r["final"]["normalized_random"] for r in res])
-        rows[m] = {"seeds": [r["seed"] for r in res], "normalized_mean": float(sc.mean()),
-                   "normalized_std": float(sc.std()), "normalized_random_mean": float(sr.mean()),
-                   "normalized_random_std": float(sr.std()),
-                   "return_mean": float(np.mean([r["final"]["return_mean"] for r in res])),
-                   "files": [f.name for f in files]}
+        fs = sorted(folder.glob(f"{m}_seed*.json"))
+        if fs:
+            results[m], files[m] = [mx.read_result(f) for f in fs], [f.name for f in fs]
+    stats = mx.summarize(results)
+    rows = stats["methods"]
+    for m, row in rows.items():
+        row["files"] = files[m]
         paper = mx.paper_score(spec.name, m, variant)
         if paper is not None:
-            rows[m]["paper_normalized"] = paper
+            row["paper_normalized"] = paper
     out = write_json_atomic(folder / "summary.json", {"task": spec.name, "preset": preset, "variant": variant,
-                                                      "methods": rows,
+                                                      "methods": rows, "paired": stats.get("paired"),
+                                                      "std": "sample standard deviation over seeds (ddof=1)",
                                                       "command": command_line(), "versions": versions()})
     for m, r in rows.items():
-        print(f"{spec.name} {m}: {r['normalized_mean']:.2f} ± {r['normalized_std']:.2f} over seeds {r['seeds']}")
+        sd = "-" if r["normalized_std"] is None else f"{r['normalized_std']:.2f}"
+        print(f"{spec.name} {m}: {r['normalized_mean']:.2f} ± {sd} over seeds {r['seeds']} "
+              f"(late half {r['late_half_mean']:.2f}, fall rate {r['fall_rate']:.2f})")
     return out
 
 

@@ -35,10 +35,6 @@ from .valuedice import ValueDiceConfig, valuedice
 METHODS = ("milo", "milo_no_penalty", "bc_expert", "bc_offline_expert", "valuedice")
 # the paper's lambda_penalty table (the authors' code uses 2.5e-3 for Hopper)
 PAPER_LAMBDA = {"Hopper": 2.5e-4, "Walker2d": 1e-7, "HalfCheetah": 1e-4, "Ant": 1e-4, "Humanoid": 5e-4}
-# the paper's normalised MILO scores on the main data: Figure 2's readings (what issue-level targets
-# compare with); Ant's from Table 3's ~50% column (its main data; Figure 2's Ant bar has no reading here).
-# None for Humanoid: Table 3 has 0.88, but the text counts it as not solved with Figure 2's small expert sets
-PAPER_MILO_SCORE = {"Hopper": 0.9, "Walker2d": 0.7, "HalfCheetah": 0.9, "Ant": 1.02}
 EVAL_SEED = 3_000_000
 
 
@@ -136,6 +132,10 @@ OFFLINE_LEVELS = ("behaviour_50", "behaviour_25", "random")
 # its 25% (main) / 12% / random datasets, the others' 50% (main) / 25% / random
 PAPER_COVERAGE = {"Hopper": (0.95, 0.66, 0.42), "Walker2d": (0.72, 0.27, 0.23), "HalfCheetah": (0.96, 0.01, 0.01),
                   "Ant": (1.02, 0.99, 0.21), "Humanoid": (0.88, 0.72, 0.08)}
+# the paper's MILO score on the main data: Table 3's first column (the main datasets, a table rather
+# than a reading of Figure 2's bars). None for Humanoid: Table 3 has 0.88, but the text counts it as
+# not solved with Figure 2's small expert sets
+PAPER_MILO_SCORE = {t: PAPER_COVERAGE[t][0] for t in ("Hopper", "Walker2d", "HalfCheetah", "Ant")}
 
 
 MAX_SAMPLES_PER_ITER = 1_000_000   # model steps in one iteration (the paper: 40 000): about 1.6 GB on Humanoid
@@ -482,6 +482,67 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir
     hist = m.run()
     ev = evaluate(task, pol, cfg.eval_episodes)   # the last iterate, never the best one
     return {"curve": hist, "final": ev, "policy": pol, "resumed_from_iteration": resumed}
+
+
+# ---- the statistics a summary reports -------------------------------------------------------
+# One convention everywhere: a spread over seeds is the sample standard deviation (ddof = 1).
+FALL_LEVEL = 0.15     # an evaluation below this share of the expert's return counts as a fall
+
+
+def sample_std(x) -> float | None:
+    """Sample standard deviation (ddof = 1) of the values; None for fewer than two."""
+    x = np.asarray(x, dtype=float)
+    return float(x.std(ddof=1)) if x.size >= 2 else None
+
+
+def evaluation_scores(result: dict) -> np.ndarray:
+    """The normalised return R / R_expert at each evaluated iteration of a run's curve, in order."""
+    r = [row["return_mean"] for row in result.get("curve", []) if np.isfinite(row.get("return_mean", np.nan))]
+    return np.asarray(r, dtype=float) / result["expert_return"]
+
+
+def late_half(result: dict) -> dict:
+    """Over the second half of a run's evaluations: the mean normalised return and the fall rate
+    (the share below FALL_LEVEL). A run with no curve (BC, ValueDICE) gives its final score."""
+    ev = evaluation_scores(result)
+    ev = ev[len(ev) // 2:] if len(ev) else np.array([result["final"]["normalized"]])
+    return {"late_half_mean": float(ev.mean()), "fall_rate": float((ev < FALL_LEVEL).mean())}
+
+
+def paired_difference(a: list[dict], b: list[dict], key: str = "normalized") -> dict | None:
+    """Per seed found in both lists, final score of a minus b: mean, standard error (sample std /
+    sqrt(n)), the differences and their seeds; None without a shared seed."""
+    fa = {r["seed"]: r["final"][key] for r in a}
+    fb = {r["seed"]: r["final"][key] for r in b}
+    seeds = sorted(set(fa) & set(fb))
+    if not seeds:
+        return None
+    d = np.array([fa[k] - fb[k] for k in seeds])
+    sd = sample_std(d)
+    return {"mean": float(d.mean()), "se": None if sd is None else sd / np.sqrt(len(d)), "n": len(d),
+            "seeds": seeds, "differences": d.tolist()}
+
+
+def summarize(results: dict) -> dict:
+    """{method: row} for ``{method: [result dicts]}``: the last iterate's normalised scores (mean and
+    sample std over seeds), the late-half mean and the fall rate (mean over seeds), and under
+    "paired" milo minus milo_no_penalty seed by seed."""
+    rows = {}
+    for m, res in results.items():
+        sc = np.array([r["final"]["normalized"] for r in res])
+        sr = np.array([r["final"]["normalized_random"] for r in res])
+        late = [late_half(r) for r in res]
+        rows[m] = {"seeds": [r["seed"] for r in res], "normalized_mean": float(sc.mean()),
+                   "normalized_std": sample_std(sc), "normalized_random_mean": float(sr.mean()),
+                   "normalized_random_std": sample_std(sr),
+                   "late_half_mean": float(np.mean([x["late_half_mean"] for x in late])),
+                   "late_half_std": sample_std([x["late_half_mean"] for x in late]),
+                   "fall_rate": float(np.mean([x["fall_rate"] for x in late])),
+                   "return_mean": float(np.mean([r["final"]["return_mean"] for r in res]))}
+    out = {"methods": rows}
+    if "milo" in results and "milo_no_penalty" in results:
+        out["paired"] = {"milo - milo_no_penalty": paired_difference(results["milo"], results["milo_no_penalty"])}
+    return out
 
 
 def score(ret: float, expert: float, random: float) -> dict:

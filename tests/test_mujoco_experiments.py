@@ -143,7 +143,7 @@ def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
     assert mx.paper_score("Hopper", "milo", "offline_b50") is None and mx.paper_score("Hopper", "bc_expert") is None
     # Figure 2's reading; Ant's from Table 3's main-data column; none for Humanoid, which the paper's
     # text counts as not solved there
-    assert mx.paper_score("Walker2d", "milo") == 0.7 and mx.paper_score("Humanoid", "milo") is None
+    assert mx.paper_score("Walker2d", "milo") == 0.72 and mx.paper_score("Humanoid", "milo") is None
     assert mx.paper_score("Ant", "milo") == mx.PAPER_COVERAGE["Ant"][0] == 1.02
     # a variant run lands in its folder and uses the data it names
     res = tmp_path / "results"
@@ -171,7 +171,8 @@ def test_summary_statistics(fake_hopper_data, tmp_path):
     s = json.loads((folder / "summary.json").read_text())["methods"]["bc_expert"]
     sc = [json.loads((folder / f"bc_expert_seed{k}.json").read_text())["final"]["normalized"] for k in (0, 1)]
     assert s["seeds"] == [0, 1]
-    assert s["normalized_mean"] == pytest.approx(np.mean(sc)) and s["normalized_std"] == pytest.approx(np.std(sc))
+    assert s["normalized_mean"] == pytest.approx(np.mean(sc)) and s["normalized_std"] == pytest.approx(np.std(sc, ddof=1))
+    assert s["late_half_mean"] == pytest.approx(np.mean(sc))    # no curve: the final score itself
     # a tagged rerun of seed 0 lands in its own folder, names it in its command, and has its own summary
     tagged = [sys.executable, "data_scripts/reproduce.py", "run", "--task", "Hopper", "--method", "bc_expert", "--seed",
               "0", "--preset", "smoke", "--results", str(res), "--data-dir", str(fake_hopper_data), "--no-progress",
@@ -186,6 +187,29 @@ def test_summary_statistics(fake_hopper_data, tmp_path):
     assert json.loads((folder / "rerun" / "summary.json").read_text())["methods"]["bc_expert"]["seeds"] == [0]
     bad = subprocess.run(tagged[:-1] + ["../x"], cwd=ROOT, capture_output=True, text=True)
     assert bad.returncode != 0 and "--tag" in bad.stderr
+
+
+def test_late_half_fall_rate_and_paired_difference_by_hand():
+    def run(seed, final, evals, expert=200.0):
+        curve = []
+        for k, r in enumerate(evals):      # evaluations every other row, NaN in between
+            curve += [{"return_mean": float("nan")}, {"return_mean": r * expert}]
+        return {"seed": seed, "expert_return": expert, "curve": curve,
+                "final": {"normalized": final, "normalized_random": final, "return_mean": final * expert}}
+    a = [run(0, 0.9, [0.1, 0.2, 0.05, 0.8, 0.9]), run(1, 0.5, [0.3, 0.1, 0.6, 0.1])]
+    b = [run(1, 0.2, [0.1, 0.2]), run(2, 0.7, [0.7, 0.7]), run(0, 0.6, [0.2, 0.4])]
+    # second halves: [0.05, 0.8, 0.9] and [0.6, 0.1]
+    assert mx.late_half(a[0]) == pytest.approx({"late_half_mean": (0.05 + 0.8 + 0.9) / 3, "fall_rate": 1 / 3})
+    assert mx.late_half(a[1]) == pytest.approx({"late_half_mean": 0.35, "fall_rate": 0.5})
+    d = mx.paired_difference(a, b)
+    assert d["seeds"] == [0, 1] and d["differences"] == pytest.approx([0.3, 0.3])
+    assert d["mean"] == pytest.approx(0.3) and d["se"] == pytest.approx(0.0, abs=1e-12)
+    s = mx.summarize({"milo": a, "milo_no_penalty": b})
+    assert s["methods"]["milo"]["normalized_std"] == pytest.approx(np.std([0.9, 0.5], ddof=1))
+    assert s["methods"]["milo"]["fall_rate"] == pytest.approx((1 / 3 + 0.5) / 2)
+    assert s["paired"]["milo - milo_no_penalty"]["n"] == 2
+    assert mx.summarize({"milo": a[:1]})["methods"]["milo"]["normalized_std"] is None   # one seed: no spread
+    assert mx.paired_difference(a[:1], b[1:2]) is None
 
 
 def test_valuedice_imitates_on_a_static_task():

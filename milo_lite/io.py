@@ -28,13 +28,14 @@ class FileCheckError(ValueError):
 
 # ---- writing -------------------------------------------------------------------------------
 
-def _to_builtin(x):
+def to_builtin(x):
+    """Dicts, lists, numpy arrays and scalars as plain Python values (for JSON and weights_only loads)."""
     if isinstance(x, dict):
-        return {str(k): _to_builtin(v) for k, v in x.items()}
+        return {str(k): to_builtin(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [_to_builtin(v) for v in x]
+        return [to_builtin(v) for v in x]
     if isinstance(x, np.ndarray):
-        return _to_builtin(x.tolist())
+        return to_builtin(x.tolist())
     if isinstance(x, np.generic):
         return x.item()
     return x
@@ -61,7 +62,7 @@ def write_json_atomic(path, data: dict) -> Path:
     path = Path(path)
     with atomic_path(path, ".tmp") as tmp:
         with open(tmp, "w") as fh:
-            json.dump(_to_builtin(data), fh, indent=2, allow_nan=True)
+            json.dump(to_builtin(data), fh, indent=2, allow_nan=True)
             fh.write("\n")
     return path
 

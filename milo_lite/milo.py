@@ -33,7 +33,7 @@ from .models import DynamicsEnsemble
 from .penalties import EnsembleDiscrepancy, SigmaPenalty
 from .rollouts import Batch, CalibratedModelEnv, ModelEnv, clip_action, concat, rollout
 from .io import (FileCheckError, atomic_torch_save, load_state_checked, load_torch, read_json,
-                 write_json_atomic, write_text_atomic)
+                 to_builtin, write_json_atomic, write_text_atomic)
 
 
 @dataclass
@@ -181,7 +181,7 @@ class Milo:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         atomic_torch_save({"policy": self.policy.state_dict(), "value": self.value.state_dict(),
                            "generator": self.gen.get_state(), "iteration": self.iteration,
-                           "history": self.history}, self._ckpt_path())
+                           "history": to_builtin(self.history)}, self._ckpt_path())   # plain floats: weights_only loads them
         # readable copies of the curve, each replaced whole (the checkpoint above is the record)
         write_json_atomic(self.out_dir / "history.json", {"config": asdict(self.cfg), "history": self.history})
         buf = io.StringIO()

@@ -496,3 +496,13 @@ def test_every_committed_result_passes_the_checked_reader():
     assert len(files) > 100
     for f in files:
         mx.read_result(f)
+
+
+def test_numpy_scalars_in_the_curve_survive_the_checkpoint(tmp_path):
+    """weights_only=True refuses numpy scalars: the checkpoint stores the curve as plain floats."""
+    m = _small_milo(tmp_path / "run", 4)
+    m.run()
+    m.history[-1]["mmd"] = np.float64(m.history[-1]["mmd"])
+    m.checkpoint()
+    again = _small_milo(tmp_path / "run", 4)
+    assert again.iteration == 4 and type(again.history[-1]["mmd"]) is float

@@ -31,6 +31,7 @@ sphinx:
     html_context:
       default_mode: light
     nb_merge_streams: true
+    nb_render_markdown_format: myst   # display(Markdown(...)) outputs parsed as MyST: pipe tables become tables
     numfig: true
     math_numfig: true
     numfig_secnum_depth: 1

@@ -143,3 +143,27 @@ def test_render_check_fails_on_a_page_from_a_failed_build(tmp_path):
     from render_check import static_problems
     kinds = " ".join(static_problems(page))
     assert "error output" in kinds and "unresolved reference" in kinds, kinds
+
+
+def test_a_table_printed_by_a_cell_renders_as_a_table(tmp_path):
+    """display(Markdown(pipes)) in a tiny book with the project's output-markdown setting: a <table>."""
+    import subprocess
+    import sys
+
+    import nbformat
+    import yaml
+    fmt = yaml.safe_load((ROOT / "_config.yml").read_text())["sphinx"]["config"]["nb_render_markdown_format"]
+    nb = nbformat.v4.new_notebook(cells=[
+        nbformat.v4.new_markdown_cell("# Tables"),
+        nbformat.v4.new_code_cell('from IPython.display import Markdown, display\n'
+                                  'display(Markdown("| task | score |\\n| --- | --- |\\n| Hopper | 0.96 |"))')],
+        metadata={"kernelspec": {"name": "python3", "language": "python", "display_name": "Python 3"}})
+    (tmp_path / "index.ipynb").write_text(nbformat.writes(nb))
+    (tmp_path / "_toc.yml").write_text("format: jb-book\nroot: index\n")
+    (tmp_path / "_config.yml").write_text(f"title: t\nexecute:\n  execute_notebooks: force\n"
+                                          f"sphinx:\n  config:\n    nb_render_markdown_format: {fmt}\n")
+    jb = Path(sys.executable).with_name("jupyter-book")
+    r = subprocess.run([str(jb), "build", str(tmp_path)], capture_output=True, text=True, timeout=300)
+    page = (tmp_path / "_build" / "html" / "index.html").read_text()
+    import re
+    assert page.count("<table") == 1 and re.search(r"<td[^>]*>\s*(<p>)?Hopper", page), r.stdout[-1500:]

@@ -98,18 +98,19 @@ class SquashedGaussianMLP(nn.Module):
         if not (np.isfinite(scale) and scale > 0):
             raise ValueError(f"policy file {path}: field 'act_scale' is {scale}, expected a finite number > 0")
         pol = cls(shape[0], shape[1], tuple(shape[2:]), act_scale=scale)
-        for k, v in pol.state_dict().items():   # files without a normaliser: identity
+        for k, v in pol.state_dict().items():   # files without a normaliser: identity (a copy, never the buffer)
             if k.startswith("obs_"):
-                state.setdefault(k, v)
-        clip = state.pop("obs_clip")              # may be inf (no clipping), never NaN or <= 0
-        if clip.numel() != 1 or not float(clip) > 0:
-            raise ValueError(f"policy file {path}: 'obs_clip' is {clip.tolist()}, expected one number > 0 (inf: none)")
+                state.setdefault(k, v.clone())
+        clip_t = state.pop("obs_clip")            # may be inf (no clipping), never NaN or <= 0
+        if clip_t.numel() != 1 or not float(clip_t) > 0:
+            raise ValueError(f"policy file {path}: 'obs_clip' is {clip_t.tolist()}, expected one number > 0 (inf: none)")
+        clip = float(clip_t)
         std = state.get("obs_std")
         if isinstance(std, torch.Tensor) and std.is_floating_point() and not (std > 0).all():
             raise ValueError(f"policy file {path}: 'obs_std' has entries <= 0 or NaN (the normaliser divides by it)")
         state["obs_clip"] = torch.tensor(1.0)    # checked above: keep it out of the finiteness check
         load_state_checked(pol, state, path, "policy file")
-        pol.obs_clip.fill_(float(clip))
+        pol.obs_clip.fill_(clip)
         return pol
 
 

@@ -506,3 +506,19 @@ def test_numpy_scalars_in_the_curve_survive_the_checkpoint(tmp_path):
     m.checkpoint()
     again = _small_milo(tmp_path / "run", 4)
     assert again.iteration == 4 and type(again.history[-1]["mmd"]) is float
+
+
+def test_a_policy_file_without_a_normaliser_acts_as_saved(tmp_path):
+    """Files of the first format hold no obs_* entries: they load as the identity normaliser (obs_clip
+    inf), and act exactly as the network that was saved (a regression: the default once aliased the buffer)."""
+    from milo_lite.data_policies import SquashedGaussianMLP
+    net = SquashedGaussianMLP(11, 3, (8, 8))
+    with torch.no_grad():
+        net.head.bias += 3.0                   # actions near the box's edge: a wrong clip would show
+    arrays = _policy_npz(tmp_path / "p.npz")
+    np.savez(tmp_path / "p.npz", **{k: v for k, v in arrays.items() if not k.startswith("w/obs_")} |
+             {f"w/{k}": v.detach().numpy() for k, v in net.state_dict().items() if not k.startswith("obs_")})
+    back = SquashedGaussianMLP.load_npz(tmp_path / "p.npz")
+    assert float(back.obs_clip) == float("inf")
+    s = torch.randn(20, 11) * 5
+    assert torch.equal(back.mean_action(s), net.mean_action(s))

@@ -173,6 +173,37 @@ def bench_master_weights() -> list:
     return rows
 
 
+def bench_bf16_emulation() -> list:
+    """Training step of emulated bfloat16 (bf16 operands, float32 sums: what a CPU without AMX runs when
+    bfloat16 is asked for) against float32, and against native bfloat16 where this CPU has AMX."""
+    import os
+    x, y, active = training_batch()
+    width = 512                                         # the cpu preset's ensemble
+    fns, saved = {}, os.environ.get("MILO_BF16")
+    modes = ["emulate", "float32"] + (["native"] if fast_bf16_cpu() else [])
+    models_ = {m: DynamicsEnsemble(DS, DA, E, (width, width)) for m in modes}
+    opts = {m: make_optimizer(models_[m], 5e-5) for m in modes}
+
+    def step(mode):
+        os.environ["MILO_BF16"] = "emulate" if mode == "emulate" else "native"
+        dt = torch.float32 if mode == "float32" else torch.bfloat16
+        return train_step(models_[mode], opts[mode], x, y, active, dt)
+    for m in modes:
+        fns[m] = (lambda m=m: step(m))
+    try:
+        t = interleaved(fns)
+    finally:
+        os.environ.pop("MILO_BF16", None) if saved is None else os.environ.__setitem__("MILO_BF16", saved)
+    rows = [{"name": f"bf16_emulated_step_{E}x{width}x{width}", "ours": t["emulate"], "reference": t["float32"],
+             "ratio": t["emulate"] / t["float32"], "unit": "s per step",
+             "note": "ours: emulated bfloat16; reference: float32 (ratio = emulation's cost factor)"}]
+    if "native" in t:
+        rows.append({"name": f"bf16_native_step_{E}x{width}x{width}", "ours": t["native"], "reference": t["float32"],
+                     "ratio": t["native"] / t["float32"], "unit": "s per step",
+                     "note": "native bfloat16 (AMX) against float32"})
+    return rows
+
+
 def bench_accuracy() -> list:
     """Holdout error of the default precision, with and without master weights, against float32."""
     s, a, s2 = synthetic(25_000)
@@ -283,16 +314,21 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--only", choices=["bf16_emulation"], help="run one group of rows (and the machine rates)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     t0 = time.time()
     rates = machine_rates()
-    rows = bench_training(rates)
-    rows += bench_accuracy()
-    rows += bench_master_weights()
-    ens, s, a = fitted_ensemble()
-    rows += bench_rollouts(ens, s, a)
-    rows.append(bench_milo_iteration(ens, s, a))
+    if args.only == "bf16_emulation":
+        rows = bench_bf16_emulation()
+    else:
+        rows = bench_training(rates)
+        rows += bench_accuracy()
+        rows += bench_master_weights()
+        rows += bench_bf16_emulation()
+        ens, s, a = fitted_ensemble()
+        rows += bench_rollouts(ens, s, a)
+        rows.append(bench_milo_iteration(ens, s, a))
     out = {"command": command_line(), "threads": args.threads, "machine_rates": rates, "rows": rows,
            "wall_time_s": time.time() - t0, "versions": versions()}
     write_json_atomic(args.out, out)

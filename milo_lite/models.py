@@ -55,13 +55,46 @@ def precision_override() -> str | None:
     return None if forced == "auto" else forced
 
 
+BF16_ENV = "MILO_BF16"
+
+
+def bf16_emulated(device) -> bool:
+    """Whether bfloat16 layers on ``device`` are emulated: operands rounded to bfloat16, products
+    accumulated in float32 and each layer's output rounded once, which is what AMX computes (measured
+    on a Xeon with AMX: 99.99% of outputs bit-equal, the rest one bf16 ulp apart by summation order).
+
+    ``MILO_BF16`` decides: 'auto' (the default) emulates on a CPU without fast bf16, where native
+    bfloat16 matmuls run about 100x slower than float32 (1 against 130 GFLOP/s on an AMD EPYC); an
+    emulated training step costs about 1.5x a float32 one (``benchmarks/run.py --only bf16_emulation``).
+    'emulate' always (on CPU), 'native' never."""
+    mode = os.environ.get(BF16_ENV, "auto").strip().lower() or "auto"
+    if mode not in ("auto", "emulate", "native"):
+        raise ValueError(f"{BF16_ENV} must be 'auto', 'emulate' or 'native', got {mode!r}")
+    if torch.device(device).type != "cpu" or mode == "native":
+        return False
+    return mode == "emulate" or not fast_bf16_cpu()
+
+
+def precision_name(dtype: torch.dtype, device) -> str:
+    """'float32', 'bfloat16', or 'bfloat16_emulated' (see :func:`bf16_emulated`): what result files record."""
+    name = str(dtype).replace("torch.", "")
+    return name + "_emulated" if dtype == torch.bfloat16 and bf16_emulated(device) else name
+
+
+def round_bf16(x: torch.Tensor) -> torch.Tensor:
+    """x rounded to the nearest bfloat16 (ties to even), kept in x's dtype; gradients are rounded
+    the same way on the way back, as bfloat16 autograd rounds them."""
+    return x.to(torch.bfloat16).to(x.dtype)
+
+
 def resolve_precision(precision: str, device) -> torch.dtype:
     if precision == "auto":
         return default_precision(device)
-    if precision == "bfloat16" and torch.device(device).type == "cpu" and not fast_bf16_cpu():
-        warnings.warn("precision='bfloat16' on a CPU without AMX: bfloat16 matmuls run about 100x slower "
-                      "than float32 here (1 against 130 GFLOP/s measured on an AMD EPYC); use 'auto' or "
-                      "'float32' unless the bfloat16 numbers themselves are the point", RuntimeWarning,
+    if precision == "bfloat16" and torch.device(device).type == "cpu" and not fast_bf16_cpu() \
+            and not bf16_emulated(device):
+        warnings.warn(f"precision='bfloat16' on a CPU without AMX and {BF16_ENV}=native: bfloat16 matmuls "
+                      "run about 100x slower than float32 here (1 against 130 GFLOP/s measured on an AMD "
+                      f"EPYC); {BF16_ENV}=auto computes the same numbers at float32 speed", RuntimeWarning,
                       stacklevel=2)
     if precision in ("float32", "bfloat16"):
         return getattr(torch, precision)
@@ -156,13 +189,23 @@ class DynamicsEnsemble(nn.Module):
         """Normalised inputs (E, B, in) -> normalised deltas (E, B, ds), float32.
 
         With ``dtype=torch.bfloat16`` the hidden layers run in bfloat16 (fp32
-        accumulation); the output layer always runs in float32, so the predictions,
-        and the disagreement between members, are not rounded to bfloat16.
+        accumulation; emulated in float32 where :func:`bf16_emulated` says so); the
+        output layer always runs in float32, so the predictions, and the disagreement
+        between members, are not rounded to bfloat16.
         """
+        return self.layers[-1](self.hidden_features(x, dtype).float())
+
+    def hidden_features(self, x: torch.Tensor, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """The last hidden layer's activations (E, B, h), in ``dtype`` (float32 where emulated)."""
+        if dtype == torch.bfloat16 and bf16_emulated(x.device):
+            for layer in self.layers[:-1]:   # autocast's arithmetic, in float32 (see bf16_emulated)
+                x = torch.relu(round_bf16(torch.baddbmm(round_bf16(layer.bias), round_bf16(x),
+                                                        round_bf16(layer.weight))))
+            return x
         with torch.autocast(x.device.type, dtype=torch.bfloat16, enabled=dtype == torch.bfloat16):
             for layer in self.layers[:-1]:
                 x = torch.relu(layer(x))
-        return self.layers[-1](x.float())
+        return x
 
     @torch.no_grad()
     def predict_delta(self, s, a) -> torch.Tensor:
@@ -216,9 +259,9 @@ class EnsembleFitConfig:
     master_weights: str = "auto"
     """How bfloat16 training keeps its float32 master weights: 'on' (bfloat16 working copies and a
     compiled one-pass AdamW, :class:`MasterWeightAdamW`), 'off' (autocast + torch's fused AdamW), or
-    'auto': on when training in bfloat16 on CPU and the largest hidden weight tensor (all members)
-    holds at least 2**22 weights (the paper's 4 x 1024 x 1024) and torch.compile works here. There the
-    update's memory traffic dominates the step (measured on this machine: 20 -> 16 ms per step; no gain
+    'auto': on when training in native (not emulated) bfloat16 on CPU, the largest hidden weight
+    tensor (all members) holds at least 2**22 weights (the paper's 4 x 1024 x 1024) and torch.compile
+    works here. There the update's memory traffic dominates the step (measured on this machine: 20 -> 16 ms per step; no gain
     at 4 x 512 x 512) and repays the one-off compile (~10-40 s, then cached on disk)."""
     split_seed: int = 0
     """Seed of the holdout split."""
@@ -301,9 +344,10 @@ def use_master_weights(setting: str, model: DynamicsEnsemble, dtype: torch.dtype
     largest = max((layer.weight.numel() for layer in model.layers[:-1]), default=0)
     if dtype != torch.bfloat16 or setting == "off" or largest == 0:
         return False
-    if setting == "on":
+    if setting == "on":     # native bfloat16 working copies, even where bf16_emulated
         return True
-    return model.device.type == "cpu" and largest >= 2 ** 22 and _fused_update() is not None
+    return (model.device.type == "cpu" and largest >= 2 ** 22 and not bf16_emulated(model.device)
+            and _fused_update() is not None)
 
 
 _FUSED_UPDATE = []      # [] not tried yet; [fn] compiled; [None] torch.compile cannot run here

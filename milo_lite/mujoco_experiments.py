@@ -25,8 +25,8 @@ from .envs import action_bounds, get_task, make, termination_fn
 from .io import MAX_ROWS, FileCheckError, file_lock, load_state_checked, load_torch, read_json, write_json_atomic
 from .milo import Milo, MiloConfig
 from .mmd import RFF_KINDS, check_lambda
-from .models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ensemble, precision_override,
-                     resolve_precision, save_ensemble, use_master_weights)
+from .models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ensemble, precision_name,
+                     precision_override, resolve_precision, save_ensemble, use_master_weights)
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
 from .presets import get_preset
 from .utils import torch_threads
@@ -276,7 +276,7 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
         del fit_key["master_weights"]     # trains as before the option existed: the same key as then
     if fit_cfg.precision == "auto" and precision_override():
         # MILO_PRECISION forces another dtype than the hardware's: never meet a model fitted in the other
-        fit_key["resolved_precision"] = str(resolve_precision("auto", fresh.device)).replace("torch.", "")
+        fit_key["resolved_precision"] = precision_name(resolve_precision("auto", fresh.device), fresh.device)
     # the cache is keyed by the data's digests and the whole fit: new data never meets an old model
     key = json.dumps({"task": spec.name, "level": level, "n": n, "seed": seed, "data_sha256": off["meta"].get("sha256"),
                       "members": cfg.ensemble_members, "hidden": list(cfg.ensemble_hidden),
@@ -581,7 +581,7 @@ def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="
             "n_expert_pairs": len(prep["expert"]["s"]), "data_sha256": prep["data_sha256"], "ensemble_fit": prep["fit"],
             "curve": res["curve"], "final": {**final, **score(final["return_mean"], r_exp, r_rand)},
             "expert_return": r_exp, "random_return": r_rand, "wall_s": time.time() - t0,
-            "model_precision": str(resolve_precision("auto", device or "cpu")).replace("torch.", ""),
+            "model_precision": precision_name(resolve_precision("auto", device or "cpu"), device or "cpu"),
             "resumed_from_iteration": res.get("resumed_from_iteration", 0),
             "policy": res["policy"]}
 

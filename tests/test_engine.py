@@ -1,6 +1,7 @@
 """The practical engine against independent computations."""
 import copy
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -511,7 +512,12 @@ def test_precision_follows_milo_precision_and_the_cpu(monkeypatch):
     assert models.default_precision("cpu") == torch.bfloat16
     monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")            # oneDNN held below AMX: bf16 is slow
     assert models.default_precision("cpu") == torch.float32
+    monkeypatch.setenv("MILO_BF16", "native")                   # native bf16 there: warned
     with pytest.warns(RuntimeWarning, match="without AMX"):
+        assert models.resolve_precision("bfloat16", "cpu") == torch.bfloat16
+    monkeypatch.delenv("MILO_BF16")                             # emulated: float32 speed, no warning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
         assert models.resolve_precision("bfloat16", "cpu") == torch.bfloat16
     monkeypatch.delenv("ONEDNN_MAX_CPU_ISA")
     monkeypatch.setenv("MILO_PRECISION", "float32")
@@ -528,3 +534,65 @@ def test_precision_follows_milo_precision_and_the_cpu(monkeypatch):
     monkeypatch.setenv("MILO_PRECISION", "fp16")
     with pytest.raises(ValueError, match="MILO_PRECISION must be"):
         models.default_precision("cpu")
+
+
+def _bf16_reference(model, x):
+    """The hidden layers as AMX computes them, in float64: bf16 operands, an exact-ish sum, one rounding."""
+    r = lambda t: t.to(torch.bfloat16).double()
+    h = x.double()
+    for layer in model.layers[:-1]:
+        h = torch.relu(r(torch.baddbmm(r(layer.bias), r(h), r(layer.weight))))
+    return h
+
+
+def test_bf16_emulation_is_bf16_operands_float32_sums_one_rounding(monkeypatch):
+    """MILO_BF16 picks native or emulated bf16 layers; the emulated hidden activations equal a float64
+    computation from bf16-rounded operands, rounded once per layer, up to one bf16 ulp where the
+    float32 sum's order flips a rounding; on an AMX CPU they match native bf16 the same way."""
+    from milo_lite import models
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
+    monkeypatch.delenv("MILO_BF16", raising=False)
+    assert models.bf16_emulated("cpu") and models.precision_name(torch.bfloat16, "cpu") == "bfloat16_emulated"
+    assert not models.bf16_emulated("cuda") and models.precision_name(torch.float32, "cpu") == "float32"
+    monkeypatch.setenv("MILO_BF16", "native")
+    assert not models.bf16_emulated("cpu") and models.precision_name(torch.bfloat16, "cpu") == "bfloat16"
+    monkeypatch.setenv("MILO_BF16", "sometimes")
+    with pytest.raises(ValueError, match="MILO_BF16 must be"):
+        models.bf16_emulated("cpu")
+    monkeypatch.undo()
+    model = DynamicsEnsemble(11, 3, 3, hidden=(256, 256), member_seeds=[5, 6, 7])
+    x = torch.randn(3, 200, 14, generator=torch.Generator().manual_seed(0))
+    monkeypatch.setenv("MILO_BF16", "emulate")
+    emulated = model.hidden_features(x, torch.bfloat16).double()
+    ref = _bf16_reference(model, x)
+    assert (emulated == ref).double().mean() > 0.999
+    assert ((emulated - ref).abs() <= 2.0 ** -7 * ref.abs()).all()     # one bf16 ulp is <= 2^-7 of the value
+    assert (emulated != model.hidden_features(x).double()).any()         # not float32 after all
+    assert torch.equal(model(x, torch.bfloat16), model.layers[-1](emulated.float()))
+    if models.fast_bf16_cpu():              # the native arithmetic it stands in for
+        monkeypatch.setenv("MILO_BF16", "native")
+        native = model.hidden_features(x, torch.bfloat16).double()
+        assert (native == emulated).double().mean() > 0.999
+        assert ((native - emulated).abs() <= 2.0 ** -7 * emulated.abs()).all()
+
+
+def test_bf16_emulated_training_follows_native_bf16(monkeypatch):
+    """One emulated bf16 fit ends where the native one does (AMX machines), while float32 differs more."""
+    from milo_lite import models
+    if not models.fast_bf16_cpu():
+        pytest.skip("needs native fast bf16 (AMX) to compare with")
+    s, a, s2 = toy_transitions()
+    fits = {}
+    for mode in ("native", "emulate"):
+        monkeypatch.setenv("MILO_BF16", mode)
+        m = DynamicsEnsemble(3, 1, 2, hidden=(64, 64))
+        fits[mode] = (m, fit_ensemble(m, s, a, s2, EnsembleFitConfig(
+            epochs=5, batch_size=32, lr=1e-2, patience=50, precision="bfloat16", master_weights="off")))
+    monkeypatch.delenv("MILO_BF16")
+    m32 = DynamicsEnsemble(3, 1, 2, hidden=(64, 64))
+    r32 = fit_ensemble(m32, s, a, s2, EnsembleFitConfig(epochs=5, batch_size=32, lr=1e-2, patience=50,
+                                                         precision="float32"))
+    nat, emu = (np.array(fits[k][1].best_holdout_mse) for k in ("native", "emulate"))
+    gap_emu = np.abs(emu - nat).max()       # measured: 0 (bit-equal) on a Xeon with AMX
+    gap_32 = np.abs(np.array(r32.best_holdout_mse) - nat).max()      # measured: about 1%
+    assert gap_emu <= 2e-3 * nat.max() and gap_emu < gap_32

@@ -300,6 +300,11 @@ def test_the_run_hands_its_rollout_rules_to_the_loop(fake_hopper_data, monkeypat
     monkeypatch.setenv("MILO_PRECISION", "float32")
     forced = json.loads(mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False)["key"])["fit"]
     assert "resolved_precision" not in plain and forced == {**plain, "resolved_precision": "float32"}
+    # bf16 forced on a CPU without AMX is emulated: a key of its own, never a native bf16 model's
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
+    monkeypatch.setenv("MILO_PRECISION", "bfloat16")
+    emulated = json.loads(mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False)["key"])["fit"]
+    assert emulated == {**plain, "resolved_precision": "bfloat16_emulated"}
 
 
 def test_a_finished_run_extends_to_more_iterations_as_one_longer_run(fake_hopper_data, tmp_path):

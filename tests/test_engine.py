@@ -116,10 +116,12 @@ def test_a_failing_compile_falls_back_to_autocast(monkeypatch):
 
 
 def test_master_weight_setting():
-    from milo_lite.models import MasterWeightAdamW, _fused_update, holdout_mse, train_step, use_master_weights
+    from milo_lite.models import (MasterWeightAdamW, _fused_update, bf16_emulated, holdout_mse, train_step,
+                                  use_master_weights)
     small, big = DynamicsEnsemble(3, 1, 2, hidden=(16, 16)), DynamicsEnsemble(3, 1, 4, hidden=(1024, 1024))
     assert not use_master_weights("auto", small, torch.bfloat16)
-    assert use_master_weights("auto", big, torch.bfloat16) == (_fused_update() is not None)   # the paper's size
+    assert use_master_weights("auto", big, torch.bfloat16) == (   # the paper's size; emulated bf16 has no copies
+        _fused_update() is not None and not bf16_emulated("cpu"))
     assert not use_master_weights("auto", big, torch.float32)       # master weights only serve bfloat16
     assert use_master_weights("on", small, torch.bfloat16) and not use_master_weights("off", big, torch.bfloat16)
     assert not use_master_weights("on", DynamicsEnsemble(3, 1, 2, hidden=()), torch.bfloat16)   # no hidden layer

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from .coverage import calibration_violations, relative_condition_number, second_moment
+from .io import read_json
 from .gp import GPModel, Kernel, RFFGP, bayes_beta, effective_dimension, fit_hyperparameters, nystrom_eigenvalues
 from .knr import KNRModel
 from .pendulum import TASKS, Pendulum
@@ -171,8 +172,24 @@ def fit_gp(env: Pendulum, off: dict, cfg: KernelConfig, seed: int, beta: float |
 
 
 def mean_std(x) -> dict:
+    """Mean and sample standard deviation (ddof = 1, the book's one convention) over seeds."""
     x = np.asarray(x, float)
-    return {"mean": float(x.mean()), "std": float(x.std()), "values": x.tolist()}
+    return {"mean": float(x.mean()), "std": float(x.std(ddof=1)) if x.size > 1 else 0.0, "values": x.tolist()}
+
+
+def read_results(path) -> dict:
+    """A results file of data_scripts/kernel_experiments.py, every {mean, std, values} entry's std
+    recomputed from its per-seed values as the sample std (ddof = 1): files written before the
+    convention was fixed store the population std (ddof = 0)."""
+    def fix(x):
+        if isinstance(x, dict):
+            if {"mean", "std", "values"} <= x.keys() and isinstance(x["values"], list):
+                return {**x, **mean_std(x["values"])}
+            return {k: fix(v) for k, v in x.items()}
+        if isinstance(x, list):
+            return [fix(v) for v in x]
+        return x
+    return fix(read_json(path))
 
 
 def _milo_return(prep, cfg, seed, model, use_penalty=True) -> dict:

@@ -14,6 +14,12 @@ from .mujoco_experiments import METHODS, read_result
 BASELINES = ("bc_expert", "bc_offline_expert", "valuedice")
 
 
+
+def seed_std(y):
+    """Sample std (ddof = 1) over seeds (axis 0); 0 for a single seed."""
+    y = np.asarray(y, float)
+    return y.std(0, ddof=1) if len(y) > 1 else np.zeros_like(y[0]) if y.ndim > 1 else 0.0
+
 def load_results(folder) -> dict:
     """{method: [result dicts sorted by seed]} for the result files in one folder."""
     folder = Path(folder)
@@ -57,7 +63,7 @@ def learning_curves(by_task: dict, milo_methods=("milo",), baselines=BASELINES, 
             if m not in res:
                 continue
             its, y = curve_matrix(res[m])
-            mu, sd = y.mean(0), y.std(0)
+            mu, sd = y.mean(0), seed_std(y)
             ax.plot(its, mu, color=style.color(m), label=style.label(m))
             ax.fill_between(its, mu - sd, mu + sd, color=style.color(m), alpha=0.2, lw=0)
         for m in baselines:
@@ -93,7 +99,7 @@ def variant_curves(panels: dict):
             if not runs:
                 continue
             its, y = curve_matrix(runs)
-            mu, sd = y.mean(0), y.std(0)
+            mu, sd = y.mean(0), seed_std(y)
             c = cyc[k % len(cyc)]
             ax.plot(its, mu, color=c, label=f"{lab} ({len(runs)})")
             ax.fill_between(its, mu - sd, mu + sd, color=c, alpha=0.18, lw=0)
@@ -120,7 +126,7 @@ def score_bars(by_task: dict, methods=("milo",) + BASELINES, paper: dict | None 
                 continue
             sc = final_scores({m: by_task[t][m]})[m]
             xi = x[i] + (k - (len(methods) - 1) / 2) * wdt
-            ax.bar(xi, sc.mean(), wdt, yerr=sc.std(), color=style.color(m), capsize=2,
+            ax.bar(xi, sc.mean(), wdt, yerr=seed_std(sc), color=style.color(m), capsize=2,
                    label=style.label(m) if i == 0 else None)
             ax.plot(np.full(len(sc), xi), sc, "k.", ms=2.5)
             if paper and m == "milo" and t in paper:

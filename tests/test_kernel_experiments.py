@@ -65,3 +65,22 @@ def test_script_resumes_after_a_finished_section(script, tmp_path, monkeypatch):
     r = json.loads(path.read_text())
     assert r["knr"]["bc"] == partial["sections"]["knr"]["bc"] and "sweeps" in r["knr"]
     assert not (tmp_path / "r.json.partial.json").exists()
+
+
+def test_read_results_recomputes_every_seed_std_as_the_sample_std(tmp_path):
+    """Files written before the ddof = 1 convention store numpy's default std; the reader gives the
+    sample std from the stored per-seed values, everywhere in the tree, and leaves the rest alone."""
+    import json
+    import numpy as np
+    from milo_lite import kernel_experiments as ke
+    v = [1.0, 2.0, 4.0, 8.0]
+    old = {"mean": float(np.mean(v)), "std": float(np.std(v)), "values": v}
+    p = tmp_path / "cpu.json"
+    p.write_text(json.dumps({"command": "x", "knr": {"milo": old, "sweeps": {"n_e": {"grid": [1, 2], "bc": [old, old]}}},
+                             "gp": {"eigenvalues": v}}))
+    r = ke.read_results(p)
+    brute = (sum((x - np.mean(v)) ** 2 for x in v) / (len(v) - 1)) ** 0.5
+    assert r["knr"]["milo"]["std"] == pytest.approx(brute) and r["knr"]["milo"]["std"] > old["std"]
+    assert all(e["std"] == pytest.approx(brute) for e in r["knr"]["sweeps"]["n_e"]["bc"])
+    assert r["knr"]["milo"]["mean"] == old["mean"] and r["gp"]["eigenvalues"] == v and r["command"] == "x"
+    assert ke.mean_std([3.0])["std"] == 0.0

@@ -2,6 +2,7 @@ title: "MILO: Model-based Imitation Learning from Offline data"
 author: The milo_lite authors
 copyright: "2026"
 only_build_toc_files: true
+bibtex_bibfiles: ["book/references.bib"]
 exclude_patterns: [".venv/*", "_build/*", "data/*", "results/*", "tests/*", "README.md", ".pytest_cache/*", "**.ipynb_checkpoints"]
 
 execute:
@@ -31,6 +32,7 @@ sphinx:
     html_context:
       default_mode: light
     nb_merge_streams: true
+    bibtex_reference_style: author_year
     nb_render_markdown_format: myst   # display(Markdown(...)) outputs parsed as MyST: pipe tables become tables
     numfig: true
     math_numfig: true

@@ -25,3 +25,4 @@ parts:
   - caption: Appendices
     chapters:
       - file: book/appendix_performance
+      - file: book/bibliography

@@ -5,8 +5,10 @@ parts:
     numbered: true
     chapters:
       - file: book/introduction
+      - file: book/notation
       - file: book/covariate_shift
       - file: book/tabular_milo
+      - file: book/random_mdps
   - caption: The practical algorithm
     numbered: true
     chapters:

@@ -68,9 +68,10 @@ render-check: install
 	$(PY) -m pip install --quiet -e ".[render]"
 	$(PY) tests/render_check.py _build/html _build/screenshots
 
-# The committed tabular results of a preset: make tabular-results MILO_PRESET=cpu
+# The committed tabular results of a preset (the map: about 16 min on one core): make tabular-results MILO_PRESET=cpu
 tabular-results: install
 	$(PY) data_scripts/tabular_experiments.py --preset $(MILO_PRESET) --out results/tabular/$(MILO_PRESET).json
+	$(PY) data_scripts/tabular_map.py --preset $(MILO_PRESET) --out results/tabular/map_$(MILO_PRESET).json
 
 # The committed kernel-chapter results (about an hour on 2 cores): make kernel-results MILO_PRESET=cpu
 kernel-results: install

@@ -112,17 +112,17 @@ def test_a_cell_summarises_its_per_mdp_numbers():
     assert c["vacuous_share"] == 1.0 and c["bound_over_H"] > 1      # Theorem 1 at n_e = 10, S = 7
 
 
-def test_the_script_writes_its_command_and_repeats_itself(tmp_path):
+def test_the_script_writes_its_command_and_what_the_library_computes(tmp_path):
+    """One smoke run of the script: provenance, one log row per cell, and a cell recomputed
+    directly through the library equal to the file's (same seeds, same numbers)."""
     out = tmp_path / "map.json"
-    runs = []
-    for _ in range(2):
-        subprocess.run([sys.executable, str(ROOT / "data_scripts" / "tabular_map.py"), "--preset", "smoke",
-                        "--out", str(out), "--no-progress"], check=True, cwd=ROOT, capture_output=True)
-        runs.append(json.loads(out.read_text()))
-    a, b = runs
+    subprocess.run([sys.executable, str(ROOT / "data_scripts" / "tabular_map.py"), "--preset", "smoke",
+                    "--out", str(out), "--no-progress"], check=True, cwd=ROOT, capture_output=True)
+    a = json.loads(out.read_text())
     assert a["command"].endswith("--preset smoke --out " + str(out) + " --no-progress") and a["preset"] == "smoke"
     assert "versions" in a and a["wall_time_s"] > 0 and a["seeds"] == list(range(a["config"]["n_mdps"]))
-    drop = lambda r: {k: v for k, v in r.items() if k not in ("wall_time_s",)}     # noqa: E731
-    assert drop(a) == drop(b)
     log = [json.loads(x) for x in out.with_name(out.name + ".log.jsonl").read_text().splitlines()]
     assert len(log) == sum(len(m["cells"]) for m in a["maps"].values()) + sum(map(len, a["slices"].values()))
+    first = a["maps"]["stickiness_x_H"]["cells"][0]
+    again = rm.cell(rm.config_for_preset("smoke"), **first["knobs"])
+    assert json.loads(json.dumps(again)) == first

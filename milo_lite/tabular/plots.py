@@ -91,3 +91,59 @@ def solver_gap(curve: dict, ax=None):
     ax.set_ylabel("objective gap to LP optimum")
     ax.legend()
     return ax
+
+
+KNOB_LABELS = {"stickiness": r"stickiness $\kappa$ of the bad states", "H": "horizon $H$",
+               "n_e": "expert pairs $n_e$", "n_o": "offline transitions $n_o$",
+               "expert_weight": r"expert share $w_e$ of $\rho$", "risk": "risk of the risky action"}
+
+
+def knob_map(m: dict, ax=None, variant: str | None = None, vmax: float | None = None, title: str | None = None):
+    """One map of MILO - BC (suboptimality; blue: MILO better), the best variant per cell unless
+    ``variant`` is given; each cell annotated with the difference and its standard error."""
+    import matplotlib.colors as mcolors
+    if ax is None:
+        _, ax = style.subplots()
+    (rk, rows), (ck, cols) = next(iter(m["rows"].items())), next(iter(m["cols"].items()))
+    pick = (lambda c: c["best_variant"]) if variant is None else (lambda c: variant)
+    diff = np.array([c["variants"][pick(c)]["diff_mean"] for c in m["cells"]]).reshape(len(rows), len(cols))
+    se = np.array([c["variants"][pick(c)]["diff_se"] for c in m["cells"]]).reshape(len(rows), len(cols))
+    vmax = vmax or float(np.abs(diff).max()) or 1.0
+    ax.imshow(diff, cmap="RdBu_r", norm=mcolors.SymLogNorm(linthresh=0.1, vmin=-vmax, vmax=vmax),
+              aspect="auto", origin="lower")
+    for i in range(len(rows)):
+        for j in range(len(cols)):
+            c = m["cells"][i * len(cols) + j]
+            txt = f"{diff[i, j]:+.2f}\n±{se[i, j]:.2f}"
+            if variant is None:
+                txt += "\n" + pick(c).replace(", b x ", " ×")
+            ax.text(j, i, txt, ha="center", va="center", fontsize=5.5)
+    ax.set_xticks(range(len(cols)), [f"{c:g}" for c in cols])
+    ax.set_yticks(range(len(rows)), [f"{r:g}" for r in rows])
+    ax.set_xlabel(KNOB_LABELS.get(ck, ck))
+    ax.set_ylabel(KNOB_LABELS.get(rk, rk))
+    ax.grid(False)
+    if title:
+        ax.set_title(title, fontsize=7.5)
+    return ax
+
+
+def knob_slice(cells: list, knob: str, ax=None, variants=None, logx: bool = False):
+    """MILO - BC (mean +- one standard error) of each variant against one knob; 0 is BC."""
+    if ax is None:
+        _, ax = style.subplots()
+    xs = [c["knobs"][knob] for c in cells]
+    names = variants or list(cells[0]["variants"])
+    for k, name in enumerate(names):
+        d = np.array([c["variants"][name]["diff_mean"] for c in cells])
+        s = np.array([c["variants"][name]["diff_se"] for c in cells])
+        col = style.GROUP_COLORS[k % len(style.GROUP_COLORS)]
+        ls = "-" if name.startswith("halt") else "--"
+        ax.errorbar(xs, d, yerr=s, fmt="o" + ls, ms=3, capsize=2, color=col, label=name.replace(", b x ", ", b×"))
+    ax.axhline(0, color="k", lw=0.8)
+    ax.set_yscale("symlog", linthresh=0.1)
+    if logx:
+        ax.set_xscale("log")
+    ax.set_xlabel(KNOB_LABELS.get(knob, knob))
+    ax.set_ylabel("MILO − BC")
+    return ax

@@ -134,15 +134,21 @@ def milo_policy(mdp: TabularMDP, model: EmpiricalModel, sigma: np.ndarray, d_e: 
         lp = solve_lp(model.as_mdp(mdp), b, d_e)
         return lp.policy, float(1.0 - lp.occupancy[-1].sum())
     S, A, H = mdp.S, mdp.A, mdp.H
+    b_halt = np.vstack([b, np.full((1, A), variant.penalty_scale * 2.0 * H)])   # the largest penalty
+    d_e_halt = np.vstack([d_e, np.zeros((1, A))])                                 # the expert is never there
+    lp = solve_lp(halt_mdp(model, mdp), b_halt, d_e_halt)
+    return lp.policy[:, :S], float(lp.occupancy[-1, S].sum())
+
+
+def halt_mdp(model: EmpiricalModel, mdp: TabularMDP) -> TabularMDP:
+    """The model with one more state, S (the unknown, MOReL's HALT): P_hat(S | s, a) is the missing
+    mass lambda / (N(s, a) + lambda), and S absorbs.  The cost is zeros: MILO's cost is f + b."""
+    S, A = mdp.S, mdp.A
     P = np.zeros((S + 1, A, S + 1))
     P[:S, :, :S] = model.P_hat
     P[:S, :, S] = model.missing_mass
     P[S, :, S] = 1.0
-    halt = TabularMDP(P, np.zeros((S + 1, A)), np.append(mdp.d0, 0.0), H)
-    b_halt = np.vstack([b, np.full((1, A), variant.penalty_scale * 2.0 * H)])
-    d_e_halt = np.vstack([d_e, np.zeros((1, A))])
-    lp = solve_lp(halt, b_halt, d_e_halt)
-    return lp.policy[:, :S], float(lp.occupancy[-1, S].sum())
+    return TabularMDP(P, np.zeros((S + 1, A)), np.append(mdp.d0, 0.0), mdp.H)
 
 
 @dataclass

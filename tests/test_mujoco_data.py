@@ -269,3 +269,22 @@ def test_coverage_mmd_matches_the_exact_kernel_mmd():
     assert same < 0.5 * est
     with pytest.raises(ValueError, match="same d"):
         md.coverage_mmd(exp_, off[:, :3], torch.Generator())
+
+
+def test_make_all_datasets_in_parallel_writes_the_serial_bytes(tmp_path):
+    """Two tasks in two spawned workers give the files one process writes task after task with the
+    same torch thread count (compared by the arrays' digests), and bad worker counts are refused."""
+    tasks = [t for t in ("Hopper", "Walker2d") if t in COMMITTED]
+    digests = []
+    for name, workers in (("serial", 1), ("parallel", 2)):
+        data = tmp_path / name
+        for t in tasks:
+            shutil.copytree(ROOT / "data" / t / "policies", data / t / "policies")
+            shutil.copy(ROOT / "data" / t / "policies.json", data / t / "policies.json")
+        md.make_all_datasets(tasks, "smoke", seed=0, data_dir=data, workers=workers, threads=1,
+                             offline_size=200, expert_episodes=2)
+        digests.append({(t, f.stem): md.array_digest({k: md.load(f, t)[k] for k in md.FIELDS})
+                        for t in tasks for f in sorted((data / t / "smoke").glob("*.npz"))})
+    assert len(digests[0]) == 4 * len(tasks) and digests[0] == digests[1]
+    with pytest.raises(ValueError, match="workers must be an integer"):
+        md.make_all_datasets(tasks, "smoke", data_dir=tmp_path / "serial", workers=0)

@@ -26,6 +26,7 @@ latex:
 sphinx:
   extra_extensions:
     - sphinx-mathjax-offline   # MathJax served from the book itself: math renders without network
+    - sphinx_proof             # numbered Algorithm boxes for the paper's algorithms
   local_extensions:
     offline_fixes: book/_ext
   config:

@@ -27,3 +27,18 @@ def partial_coverage_explorer(cfg: TabularConfig, n_seeds: int = 10):
                                description="p_expert"),
         lam=w.FloatLogSlider(value=cfg.lam, base=10, min=-1, max=2, step=0.25, description="lambda"),
     )
+
+
+def knob_map_explorer(result: dict):
+    """Dropdowns over a map file's maps and MILO variants (or the best per cell); redraws the map."""
+    import ipywidgets as w
+
+    def show(map_name, variant):
+        fig, ax = plt.subplots(figsize=(3.6, 2.9))
+        plots.knob_map(result["maps"][map_name], ax, variant=None if variant == "best per cell" else variant)
+        fig.tight_layout()
+        plt.show()
+
+    names = [v["name"] for v in result["variants"]]
+    return w.interactive(show, map_name=w.Dropdown(options=list(result["maps"]), description="map"),
+                         variant=w.Dropdown(options=["best per cell"] + names, description="variant"))

@@ -52,9 +52,33 @@ _STATIC_MARKS = (
 )
 
 
-def static_problems(page_html: str) -> list[str]:
-    """What in a built page shows that its build went wrong, each with the text it was found in."""
+# what a reader should not see: a table left as pipes (outside code), an assert in a visible cell input
+_RAW_TABLE = re.compile(r"\|\s*:?(?:-{3,}|[\u2013\u2014][-\u2013\u2014]*):?\s*\|")   # smart quotes turn --- into a dash
+_ASSERT_KEYWORD = re.compile(r'<span class="k">assert</span>')
+
+
+def _without(page_html: str, tag: str) -> str:
+    return re.sub(rf"<{tag}\b.*?</{tag}>", " ", page_html, flags=re.S)
+
+
+def reader_problems(page_html: str) -> list[str]:
+    """A pipe table that did not render (its delimiter row in the page's text, code blocks aside),
+    and an ``assert`` statement in a cell input a reader sees (collapsed inputs and removed ones aside)."""
     out = []
+    text = html.unescape(re.sub(r"<[^>]+>", " ", _without(_without(page_html, "pre"), "script")))
+    for m in _RAW_TABLE.finditer(text):
+        out.append(f"a table left as text: {' '.join(text[max(0, m.start() - 60): m.end() + 60].split())!r}")
+    shown = _without(page_html, "details")
+    n = len(_ASSERT_KEYWORD.findall(shown))
+    if n:
+        out.append(f"{n} assert statement(s) in visible cell inputs")
+    return out
+
+
+def static_problems(page_html: str) -> list[str]:
+    """What in a built page shows that its build went wrong, each with the text it was found in,
+    and what a reader should not see (:func:`reader_problems`)."""
+    out = reader_problems(page_html)
     for pattern, what in _STATIC_MARKS:
         for m in pattern.finditer(page_html):
             near = html.unescape(re.sub(r"<[^>]+>", " ", page_html[m.start(): m.end() + 160]))

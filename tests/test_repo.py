@@ -131,14 +131,23 @@ def test_render_check_fails_on_a_page_from_a_failed_build(tmp_path):
     (tmp_path / "broken.ipynb").write_text(notebook([
         nbformat.v4.new_markdown_cell("# Broken\n\nSee {numref}`fig-nowhere`."),
         nbformat.v4.new_code_cell("assert 1 == 2, 'a claim that fails'")]))
-    (tmp_path / "_toc.yml").write_text("format: jb-book\nroot: clean\nchapters:\n  - file: broken\n")
+    (tmp_path / "reader.ipynb").write_text(notebook([
+        nbformat.v4.new_markdown_cell("# Reader\n\n| a | b |\n| --- |\n| 1 | 2 |"),   # a malformed table: text
+        nbformat.v4.new_code_cell("assert 2 > 1   # a visible check"),
+        nbformat.v4.new_code_cell("assert 3 > 1", metadata={"tags": ["hide-input"]}),
+        nbformat.v4.new_code_cell("assert 4 > 1", metadata={"tags": ["remove-input"]}),
+        nbformat.v4.new_code_cell("rows = ['| x |', '| --- |']\nprint('\\n'.join(rows))")]))   # pipes in code: fine
+    (tmp_path / "_toc.yml").write_text("format: jb-book\nroot: clean\nchapters:\n  - file: broken\n  - file: reader\n")
     (tmp_path / "_config.yml").write_text('title: t\nexecute:\n  execute_notebooks: force\n  allow_errors: false\n'
                                           'sphinx:\n  config:\n    numfig: true\n')
     jb = Path(sys.executable).with_name("jupyter-book")
     r = subprocess.run([str(jb), "build", str(tmp_path), "--keep-going"], capture_output=True, text=True, timeout=300)
     html_dir = tmp_path / "_build" / "html"
     assert (html_dir / "broken.html").exists(), r.stdout[-2000:] + r.stderr[-2000:]
-    assert static_check(html_dir, ["clean.html", "broken.html"]) == ["broken.html"]
+    assert static_check(html_dir, ["clean.html", "broken.html", "reader.html"]) == ["broken.html", "reader.html"]
+    from render_check import reader_problems
+    seen = reader_problems((html_dir / "reader.html").read_text())
+    assert len(seen) == 2 and "a table left as text" in seen[0] and seen[1].startswith("1 assert"), seen
     page = (html_dir / "broken.html").read_text()
     from render_check import static_problems
     kinds = " ".join(static_problems(page))

@@ -135,15 +135,20 @@ def projection_explorer(datasets: dict):
 
 
 def filmstrip(frames: dict, steps, dt: float):
-    """Rows = policies, columns = time steps: the same start state, different policies."""
+    """Rows = policies, columns = time steps: the same start state, different policies.
+
+    Each value is render_frames' array (one frame per step) or render_at's {step: frame}; a step
+    the episode did not reach shows the last frame it did, marked 'ended'."""
     fig, axes = style.subplots(len(steps), len(frames), width=1.25, height=1.3, squeeze=False)
     for i, (name, fr) in enumerate(frames.items()):
+        if not isinstance(fr, dict):
+            fr = dict(enumerate(fr))
         for j, t in enumerate(steps):
             ax = axes[i][j]
-            ax.imshow(fr[min(t, len(fr) - 1)])
+            ax.imshow(fr[t] if t in fr else fr[max(k for k in fr if k <= t)])
             ax.set_xticks([]), ax.set_yticks([])
             ax.grid(False)
-            if t >= len(fr):
+            if t not in fr:
                 ax.text(0.5, 0.5, "ended", transform=ax.transAxes, ha="center", color="w",
                         bbox={"color": "k", "alpha": 0.6})
             if i == 0:

@@ -67,7 +67,7 @@ except Exception as e:
                       "to a backend this machine has") from e
 
 __all__ = ["TASKS", "MiloEnv", "RenderError", "TaskSpec", "get_task", "make", "register_envs",
-           "render_frames", "reward_fn", "termination_fn"]
+           "render_at", "render_frames", "reward_fn", "termination_fn"]
 
 _BAD_STATE_WARNINGS = [int(getattr(mujoco.mjtWarning, f"mjWARN_BAD{q}"))
                        for q in ("QPOS", "QVEL", "QACC")]
@@ -369,6 +369,23 @@ def render_frames(env: MiloEnv | str, policy_fn: Callable[[np.ndarray], Any], n_
     (n_frames, height, width, 3): the reset frame and one per step, stopping early at
     termination. `env` is a task name or a MiloEnv; a MiloEnv not made with
     render_mode="rgb_array" at this size is replaced by a fresh one of its task."""
+    frames, _ = _rollout_frames(env, policy_fn, n_steps, width, height, seed, keep=None)
+    return np.stack([frames[t] for t in sorted(frames)])
+
+
+def render_at(env: MiloEnv | str, policy_fn: Callable[[np.ndarray], Any], steps, width: int = 480,
+              height: int = 480, seed: int | None = None) -> tuple[dict, int]:
+    """The same rollout as :func:`render_frames` up to max(steps), rendered only at ``steps``
+    (0 is the reset) and at the step an episode ends early: ({step: frame}, the number of steps
+    taken before the episode ended or max(steps) was reached). Rendering is most of a filmstrip's cost; the
+    simulation is the same, so the frames equal render_frames' at those steps."""
+    steps = sorted({int(t) for t in steps})
+    if not steps or steps[0] < 0:
+        raise ValueError(f"steps must be non-negative step indices, got {steps}")
+    return _rollout_frames(env, policy_fn, steps[-1], width, height, seed, keep=set(steps))
+
+
+def _rollout_frames(env, policy_fn, n_steps, width, height, seed, keep):
     own = isinstance(env, str) or env.render_mode != "rgb_array" or \
         (env.sim.width, env.sim.height) != (width, height)
     if not os.environ.get("MUJOCO_GL") and not (os.environ.get("DISPLAY")
@@ -381,16 +398,18 @@ def render_frames(env: MiloEnv | str, policy_fn: Callable[[np.ndarray], Any], n_
         obs, _ = r_env.reset(seed=seed)
         try:
             _track_root(r_env)
-            frames = [r_env.render()]
+            frames = {0: r_env.render()} if keep is None or 0 in keep else {}
         except Exception as e:  # GL backends fail with assorted exception types
             raise RenderError(f"rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} "
                               f"({type(e).__name__}: {e}); try MUJOCO_GL=egl or osmesa") from e
-        for _ in range(n_steps):
+        t = 0
+        for t in range(1, n_steps + 1):
             obs, _, term, trunc, _ = r_env.step(policy_fn(obs))
-            frames.append(r_env.render())
+            if keep is None or t in keep or term or trunc:   # the last frame of an early end, too
+                frames[t] = r_env.render()
             if term or trunc:
                 break
-        return np.stack(frames)
+        return frames, t
     finally:
         if own:
             r_env.close()

@@ -264,3 +264,24 @@ def test_save_video_round_trip(tmp_path):
         envs.save_video(frames.astype(float), tmp_path / "w.gif")
     with pytest.raises(ValueError, match="GIF"):
         envs.save_video(frames, tmp_path / "w.mp4")
+
+
+def test_render_at_gives_render_frames_frames_at_those_steps(monkeypatch):
+    """Same rollout, rendered only where asked (and where the episode ended): the frames are
+    render_frames' frames at those steps, bit for bit, and the step counts agree."""
+    import os
+    if not os.environ.get("MUJOCO_GL"):
+        monkeypatch.setenv("MUJOCO_GL", "egl")
+    push = lambda o: np.full(3, 0.8)          # noqa: E731  (Hopper falls within a few dozen steps)
+    try:
+        full = envs.render_frames("Hopper", push, 60, width=48, height=40, seed=1)
+    except envs.RenderError as e:
+        pytest.skip(f"no OpenGL context here (set MUJOCO_GL=egl or osmesa): {e}")
+    steps = [0, 3, 10, 59, 60]
+    frames, n = envs.render_at("Hopper", push, steps, width=48, height=40, seed=1)
+    assert n == len(full) - 1 < 60                             # it fell: the episode ended early
+    assert sorted(frames) == [t for t in steps if t <= n] + ([n] if n not in steps else [])
+    for t, fr in frames.items():
+        assert np.array_equal(fr, full[t]), t
+    with pytest.raises(ValueError, match="non-negative"):
+        envs.render_at("Hopper", push, [-1, 2])

@@ -14,26 +14,22 @@ Not part of CI: run it on an otherwise idle machine.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-import torch  # noqa: E402
-from torch import nn  # noqa: E402
+import torch
+from torch import nn
 
-from milo_lite.milo import Milo, MiloConfig  # noqa: E402
-from milo_lite.models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, holdout_mse,  # noqa: E402
+from milo_lite.milo import Milo, MiloConfig
+from milo_lite.models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, holdout_mse,
                               MasterWeightAdamW, ensemble_optimizer, fast_bf16_cpu, make_optimizer,
                               resolve_precision,
                               train_step)
-from milo_lite.npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction  # noqa: E402
-from milo_lite.penalties import EnsembleDiscrepancy  # noqa: E402
-from milo_lite.rollouts import ModelEnv, rollout  # noqa: E402
-from milo_lite.utils import command_line, versions  # noqa: E402
-from milo_lite.io import write_json_atomic  # noqa: E402
+from milo_lite.npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
+from milo_lite.penalties import EnsembleDiscrepancy
+from milo_lite.rollouts import ModelEnv, rollout
+from milo_lite.utils import command_line, versions
+from milo_lite.io import write_json_atomic
 
 DS, DA, E, HIDDEN, BATCH, NPG_SAMPLES = 12, 3, 4, (1024, 1024), 256, 40_000
 

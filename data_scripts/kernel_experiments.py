@@ -14,20 +14,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
-import torch  # noqa: E402
+import torch
 
-from milo_lite import kernel_experiments as ke  # noqa: E402
-from milo_lite import seed_everything  # noqa: E402
-from milo_lite.presets import PRESETS, get_preset  # noqa: E402
-from milo_lite.utils import command_line, versions  # noqa: E402
-from milo_lite.io import read_json, write_json_atomic  # noqa: E402
+from milo_lite import kernel_experiments as ke
+from milo_lite import seed_everything
+from milo_lite.presets import PRESETS, get_preset
+from milo_lite.utils import command_line, versions
+from milo_lite.io import read_json, write_json_atomic
 
 
 def run(preset: str, out: Path, progress: bool = True, threads: int = 2) -> dict:

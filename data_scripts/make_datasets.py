@@ -18,17 +18,15 @@ same policy, seed and size are validated and kept (--no-reuse regenerates them).
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
+import torch
+
+from milo_lite import mujoco_data
+from milo_lite.envs import TASKS
+from milo_lite.presets import PRESETS, get_preset
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-import torch  # noqa: E402
-
-from milo_lite import mujoco_data  # noqa: E402
-from milo_lite.envs import TASKS  # noqa: E402
-from milo_lite.presets import PRESETS, get_preset  # noqa: E402
 
 
 def main(argv=None) -> dict:

@@ -17,24 +17,19 @@ penalty_scale_<method>_seed<K>.json (atomically).
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-
-from milo_lite import mmd  # noqa: E402
-from milo_lite import mujoco_experiments as mx  # noqa: E402
-from milo_lite.bc import BCConfig  # noqa: E402
-from milo_lite.npg import ValueFunction  # noqa: E402
-from milo_lite.rollouts import clip_action  # noqa: E402
-from milo_lite.utils import command_line, versions  # noqa: E402
-from milo_lite.io import write_json_atomic  # noqa: E402
+from milo_lite import mmd
+from milo_lite import mujoco_experiments as mx
+from milo_lite.bc import BCConfig
+from milo_lite.npg import ValueFunction
+from milo_lite.rollouts import clip_action
+from milo_lite.utils import command_line, versions
+from milo_lite.io import write_json_atomic
 from reproduce import add_result_arguments, load_result_run  # noqa: E402  (this folder)
-
 
 
 def cost_terms(loop, batch, lam: float, clip: str) -> dict:

@@ -10,24 +10,22 @@ from them and a seed.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from dataclasses import asdict
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+import torch
 
-import torch  # noqa: E402
-
-from milo_lite import seed_everything  # noqa: E402
-from milo_lite.datasets import save_dataset  # noqa: E402
-from milo_lite.pendulum import TASKS, Pendulum  # noqa: E402
-from milo_lite.pendulum_data import (evaluate_policy, load_policies, make_datasets, new_policy,  # noqa: E402
+from milo_lite import seed_everything
+from milo_lite.datasets import save_dataset
+from milo_lite.pendulum import TASKS, Pendulum
+from milo_lite.pendulum_data import (evaluate_policy, load_policies, make_datasets, new_policy,
                                      save_policy, train_expert)
-from milo_lite.presets import PRESETS, get_preset  # noqa: E402
-from milo_lite.utils import command_line, versions  # noqa: E402
-from milo_lite.io import write_json_atomic  # noqa: E402
+from milo_lite.presets import PRESETS, get_preset
+from milo_lite.utils import command_line, versions
+from milo_lite.io import write_json_atomic
+
+ROOT = Path(__file__).resolve().parents[1]
 
 DATA = ROOT / "data"
 SIZES = {"smoke": 20_000, "cpu": 100_000, "paper": 1_000_000}

@@ -22,24 +22,22 @@ from __future__ import annotations
 
 import argparse
 import re
-import sys
 import time
 from pathlib import Path
 
+import numpy as np
+import torch
+
+from milo_lite import seed_everything
+from milo_lite import mujoco_experiments as mx
+from milo_lite.envs import get_task
+from milo_lite.mmd import RFF_KINDS
+from milo_lite.presets import PRESETS, get_preset
+from milo_lite.utils import command_line, versions
+from milo_lite.checks import integer
+from milo_lite.io import MAX_SEED, atomic_torch_save, check_writable, write_json_atomic
+
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from milo_lite import seed_everything  # noqa: E402
-from milo_lite import mujoco_experiments as mx  # noqa: E402
-from milo_lite.envs import get_task  # noqa: E402
-from milo_lite.mmd import RFF_KINDS  # noqa: E402
-from milo_lite.presets import PRESETS, get_preset  # noqa: E402
-from milo_lite.utils import command_line, versions  # noqa: E402
-from milo_lite.checks import integer  # noqa: E402
-from milo_lite.io import MAX_SEED, atomic_torch_save, check_writable, write_json_atomic  # noqa: E402
 
 
 def add_variant_arguments(q) -> None:

@@ -17,20 +17,19 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
-from milo_lite.data_policies import DataPolicy, SquashedGaussianMLP  # noqa: E402
-from milo_lite.envs import action_bounds, get_task  # noqa: E402
-from milo_lite.mujoco_data import collect  # noqa: E402
-from milo_lite.utils import command_line, versions  # noqa: E402
-from milo_lite.io import read_json, write_json_atomic  # noqa: E402
+from milo_lite.data_policies import DataPolicy, SquashedGaussianMLP
+from milo_lite.envs import action_bounds, get_task
+from milo_lite.mujoco_data import collect
+from milo_lite.utils import command_line, versions
+from milo_lite.io import read_json, write_json_atomic
+
+ROOT = Path(__file__).resolve().parents[1]
 
 EVAL_SEED = 1_000_000       # evaluation episodes never share reset seeds with the datasets
 SCREEN_SEED = 2_000_000     # choosing uses other episodes than reporting (no winner's curse)

@@ -8,17 +8,14 @@ versions and wall time.  Suboptimality is V^pi - V^{pi_e} in the true MDP.
 from __future__ import annotations
 
 import argparse
-import sys
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without install
 
-from milo_lite import seed_everything  # noqa: E402
-from milo_lite.presets import PRESETS, get_preset  # noqa: E402
-from milo_lite.tabular import experiments as ex  # noqa: E402
-from milo_lite.utils import command_line, versions  # noqa: E402
-from milo_lite.io import write_json_atomic  # noqa: E402
+from milo_lite import seed_everything
+from milo_lite.presets import PRESETS, get_preset
+from milo_lite.tabular import experiments as ex
+from milo_lite.utils import command_line, versions
+from milo_lite.io import write_json_atomic
 
 
 def run(preset: str, progress: bool = True) -> dict:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,12 +26,11 @@ import numpy as np
 import torch
 from torch import nn
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from milo_lite import envs  # noqa: E402
-from milo_lite.data_policies import SquashedGaussianMLP  # noqa: E402
-from milo_lite.models import EnsembleLinear  # noqa: E402
-from milo_lite.utils import command_line, seed_everything, versions  # noqa: E402
-from milo_lite.io import atomic_torch_save, load_torch, save_npz_atomic, write_json_atomic  # noqa: E402
+from milo_lite import envs
+from milo_lite.data_policies import SquashedGaussianMLP
+from milo_lite.models import EnsembleLinear
+from milo_lite.utils import command_line, seed_everything, versions
+from milo_lite.io import atomic_torch_save, load_torch, save_npz_atomic, write_json_atomic
 
 
 @dataclass

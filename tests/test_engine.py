@@ -108,6 +108,7 @@ def test_a_failing_compile_falls_back_to_autocast(monkeypatch):
         return fail
     monkeypatch.setattr(models, "_FUSED_UPDATE", [])
     monkeypatch.setattr(torch, "compile", no_compiler)
+    monkeypatch.setenv("MILO_BF16", "native")   # the fallback concerns native bf16 (emulated bf16 never compiles)
     big = DynamicsEnsemble(3, 1, 4, hidden=(1024, 1024))
     with pytest.warns(UserWarning, match="no C\\+\\+ compiler"):
         assert not models.use_master_weights("auto", big, torch.bfloat16)

@@ -106,8 +106,9 @@ def knob_map(m: dict, ax=None, variant: str | None = None, vmax: float | None = 
         _, ax = style.subplots()
     (rk, rows), (ck, cols) = next(iter(m["rows"].items())), next(iter(m["cols"].items()))
     pick = (lambda c: c["best_variant"]) if variant is None else (lambda c: variant)
-    diff = np.array([c["variants"][pick(c)]["diff_mean"] for c in m["cells"]]).reshape(len(rows), len(cols))
-    se = np.array([c["variants"][pick(c)]["diff_se"] for c in m["cells"]]).reshape(len(rows), len(cols))
+    from .random_mdps import map_matrix
+    diff = map_matrix(m, lambda c: c["variants"][pick(c)]["diff_mean"])
+    se = map_matrix(m, lambda c: c["variants"][pick(c)]["diff_se"])
     vmax = vmax or float(np.abs(diff).max()) or 1.0
     ax.imshow(diff, cmap="RdBu_r", norm=mcolors.SymLogNorm(linthresh=0.1, vmin=-vmax, vmax=vmax),
               aspect="auto", origin="lower")

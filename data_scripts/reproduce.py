@@ -50,6 +50,12 @@ def add_variant_arguments(q) -> None:
                    help="whole expert trajectories instead of pairs; results go to <preset>/expert_traj<N>/")
     q.add_argument("--max-kl", type=float, default=None,
                    help="NPG's KL bound (default: the preset's); results go to <preset>/max_kl<X>/")
+    q.add_argument("--plain-step", action="store_true",
+                   help="NPG takes the authors' step sqrt(delta / x'Fx) with no backtracking line search "
+                        "(quadratic-model KL delta / 2); results go to <preset>/plain_step/")
+    q.add_argument("--cg-damping", type=float, default=None,
+                   help="damping of the Fisher-vector product in NPG's conjugate gradient (default: the "
+                        "preset's 1e-4, the authors'; the paper's table: 1e-5); results go to <preset>/cg_damping<X>/")
     q.add_argument("--lambda-penalty", type=float, default=None,
                    help="the penalty's weight in the cost (default: the paper's per task); "
                         "results go to <preset>/lambda<X>/")
@@ -116,7 +122,8 @@ def variant_of(a, task: str, preset: str) -> tuple:
     """(config, variant folder name) of parsed variant options."""
     return mx.variant_config(task, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl,
                              a.lambda_penalty, a.reset_starts, a.ensemble_epochs, a.iterations,
-                             a.samples_per_iter, a.fill_samples, a.clip_actions, a.state_norm, a.rff)
+                             a.samples_per_iter, a.fill_samples, a.clip_actions, a.state_norm, a.rff,
+                             a.plain_step, a.cg_damping)
 
 
 def result_folder(a, task: str, preset: str, variant: str) -> Path:

@@ -146,7 +146,8 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
                    lambda_penalty: float | None = None, reset_starts: float | None = None,
                    ensemble_epochs: int | None = None, iterations: int | None = None,
                    samples_per_iter: int | None = None, fill_samples: bool = False,
-                   clip_actions: bool = False, state_norm: str | None = None, rff_kind: str | None = None) -> tuple:
+                   clip_actions: bool = False, state_norm: str | None = None, rff_kind: str | None = None,
+                   plain_step: bool = False, cg_damping: float | None = None) -> tuple:
     """The preset's config with one experiment's change, and the variant's folder name ('main' if none)."""
     cfg = base = config_for(task, preset)
     if state_norm is not None and state_norm not in STATE_NORM_RULES:
@@ -157,6 +158,7 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
         check_lambda(lambda_penalty)     # before an ensemble fit, not after it
     # every budget is bounded here, before any data is read or any ensemble fitted
     number_in(max_kl, "max_kl", 0.0, 10.0, lo_open=True, none_ok=True)
+    number_in(cg_damping, "cg_damping", 0.0, 1.0, none_ok=True)
     integer(n_expert, "n_expert", 1, MAX_ROWS, none_ok=True)
     integer(expert_trajectories, "expert_trajectories", 0, mujoco_data.MAX_EXPERT_EPISODES)
     for name, value, hi in (("ensemble_epochs", ensemble_epochs, 100_000), ("iterations", iterations, 1_000_000),
@@ -175,6 +177,14 @@ def variant_config(task: str, preset: str | None, offline: str = "main", n_exper
         parts.append(f"expert_traj{expert_trajectories}")
     if max_kl is not None and max_kl != base.npg.max_kl:
         parts.append(f"max_kl{max_kl:g}")
+    # the NPG step's two departures from the authors' / the paper's loop, one flag each
+    if plain_step and base.npg.line_search:
+        # the authors' step sqrt(delta / x'Fx) with no backtracking: its quadratic-model KL is delta / 2
+        cfg = replace(cfg, npg=replace(cfg.npg, line_search=False, max_kl=cfg.npg.max_kl / 2))
+        parts.append("plain_step")
+    if cg_damping is not None and cg_damping != base.npg.cg_damping:
+        cfg = replace(cfg, npg=replace(cfg.npg, cg_damping=float(cg_damping)))
+        parts.append(f"cg_damping{cg_damping:g}")
     if reset_starts is not None and reset_starts != base.initial_start_fraction:
         if not 0 <= reset_starts <= 1 - 0.2:
             raise ValueError(f"reset_starts must lie in [0, 0.8] (0.2 start from expert states), got {reset_starts}")

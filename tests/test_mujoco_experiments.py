@@ -390,3 +390,15 @@ def test_reset_starts_draw_from_the_offline_episodes_first_states(fake_hopper_da
     with pytest.raises(ValueError, match="initial_states"):
         Milo(prep["ensemble"], prep["offline"], prep["expert"], mx.new_policy("Hopper", cfg, 0),
              __import__("milo_lite.npg", fromlist=["ValueFunction"]).ValueFunction(12, (8,)), mcfg)
+
+
+def test_loop_departure_variants():
+    base = mx.config_for("Hopper", "cpu")
+    assert base.npg.line_search and base.npg.cg_damping == 1e-4
+    cfg, v = mx.variant_config("Hopper", "cpu", clip_actions=True, plain_step=True)
+    assert v == "plain_step_clip_actions" and not cfg.npg.line_search and cfg.npg.max_kl == base.npg.max_kl / 2
+    cfg, v = mx.variant_config("Hopper", "cpu", clip_actions=True, cg_damping=1e-5)
+    assert v == "cg_damping1e-05_clip_actions" and cfg.npg.cg_damping == 1e-5 and cfg.npg.line_search
+    assert mx.variant_config("Hopper", "cpu", cg_damping=1e-4) == (base, "main")
+    with pytest.raises(ValueError, match="cg_damping"):
+        mx.variant_config("Hopper", "cpu", cg_damping=-1.0)

@@ -13,10 +13,13 @@ $(PY):
 	$(PY) -m pip install --quiet --upgrade pip
 
 # torch==2.13.0 first: on this machine pip takes the CPU wheel on disk instead of
-# a several-GB CUDA download; the project's torch>=2.1 is then already satisfied.
+# a several-GB CUDA download; the project's torch>=2.1 is then already satisfied, and uv keeps it.
+# uv installs the rest (the same versions pip resolves, measured: 15 s against about 8 min);
+# pip is the fallback where uv cannot be installed.
 $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install --quiet "torch==2.13.0" || $(PY) -m pip install --quiet "torch>=2.1"
-	$(PY) -m pip install --quiet -e ".[book,dev,minari]"
+	$(PY) -m pip install --quiet uv && $(PY) -m uv pip install --python $(PY) --quiet -e ".[book,dev,minari]" \
+	    || $(PY) -m pip install --quiet -e ".[book,dev,minari]"
 	$(PY) -m ipykernel install --sys-prefix --name python3 >/dev/null
 	touch $(STAMP)
 

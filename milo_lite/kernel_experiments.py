@@ -25,6 +25,7 @@ from .knr import KNRModel
 from .pendulum import TASKS, Pendulum
 from .pendulum_data import load_policies, make_datasets
 from .pendulum_experiments import run_bc, run_milo
+from .parallel import map_jobs
 from .presets import get_preset
 from .rollouts import CalibratedModelEnv, rollout
 
@@ -248,31 +249,51 @@ def calibration(task: str, cfg: KernelConfig, make_model, n_offline: int, draws:
 
 
 # the KNR chapter -------------------------------------------------------------------------
-def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None) -> dict:
+def _knr_seed(cfg: KernelConfig, seed: int) -> dict:
+    """One seed of the KNR comparison: data, the fitted KNR, BC and MILO with and without b."""
+    d = make_data("pendulum", cfg, seed)
+    m = fit_knr(d["env"], d["offline"], cfg)
+    c = relative_condition_number(second_moment(d["env"].features(d["pool"]["s"], d["pool"]["a"])),
+                                  second_moment(d["env"].features(d["offline"]["s"], d["offline"]["a"])))
+    r = {"beta": m.beta, "rcn": c.value,
+         "share_beyond": float((d["pool"]["a"].abs() > cfg.torque_limit + 1e-6).double().mean()),
+         "bc": run_bc(d, seed)}
+    for key, pen in (("milo", True), ("milo_no_penalty", False)):
+        r[key] = _milo_return(d, cfg, seed, m, pen)
+    r["expert"], r["behaviour"] = d["returns"]["expert"], d["returns"]["behaviour"]
+    return r
+
+
+def per_seed(fn, cfg, workers: int = 1, desc: str | None = None) -> list:
+    """``[fn(cfg, seed) for seed in cfg.seeds]``; with ``workers`` > 1 in that many processes, one
+    torch thread each (the same numbers as a one-thread serial loop), with a progress bar."""
+    if workers == 1:
+        return [fn(cfg, seed) for seed in cfg.seeds]
+    return map_jobs(fn, [(cfg, seed) for seed in cfg.seeds], workers, progress=desc is not None, desc=desc)
+
+
+def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None, workers: int = 1) -> dict:
+    """MILO (KNR) with and without the penalty vs BC on the torque-limited pendulum, per seed (in
+    ``workers`` processes); then calibration, Err_o and (``sweeps``) the n_e / behaviour sweeps."""
     task = "pendulum"
     out = {"bc": [], "milo": [], "milo_no_penalty": [], "curves": {"milo": [], "milo_no_penalty": []},
            "mean_penalty": {"milo": [], "milo_no_penalty": []}, "model_return": {"milo": [], "milo_no_penalty": []},
            "share_beyond_limit": {"milo": [], "milo_no_penalty": []},
            "expert": [], "behaviour": []}
     rcn, share_beyond, beta_theory = [], [], []
-    for seed in cfg.seeds:
-        d = make_data(task, cfg, seed)
-        m = fit_knr(d["env"], d["offline"], cfg)
-        beta_theory.append(m.beta)
-        c = relative_condition_number(second_moment(d["env"].features(d["pool"]["s"], d["pool"]["a"])),
-                                      second_moment(d["env"].features(d["offline"]["s"], d["offline"]["a"])))
-        rcn.append(c.value)
-        share_beyond.append(float((d["pool"]["a"].abs() > cfg.torque_limit + 1e-6).double().mean()))
-        out["bc"].append(run_bc(d, seed))
-        for key, pen in (("milo", True), ("milo_no_penalty", False)):
-            r = _milo_return(d, cfg, seed, m, pen)
-            out[key].append(r["final"])
-            out["curves"][key].append(r["curve"])
-            out["mean_penalty"][key].append(r["mean_penalty"])
-            out["model_return"][key].append(r["model_return"])
-            out["share_beyond_limit"][key].append(r["share_beyond_limit"])
-        out["expert"].append(d["returns"]["expert"])
-        out["behaviour"].append(d["returns"]["behaviour"])
+    for seed, r in zip(cfg.seeds, per_seed(_knr_seed, cfg, workers, "KNR seeds")):
+        beta_theory.append(r["beta"])
+        rcn.append(r["rcn"])
+        share_beyond.append(r["share_beyond"])
+        out["bc"].append(r["bc"])
+        for key in ("milo", "milo_no_penalty"):
+            out[key].append(r[key]["final"])
+            out["curves"][key].append(r[key]["curve"])
+            out["mean_penalty"][key].append(r[key]["mean_penalty"])
+            out["model_return"][key].append(r[key]["model_return"])
+            out["share_beyond_limit"][key].append(r[key]["share_beyond_limit"])
+        out["expert"].append(r["expert"])
+        out["behaviour"].append(r["behaviour"])
         if progress:
             progress(f"KNR seed {seed}: milo {out['milo'][-1]:.0f}, no penalty {out['milo_no_penalty'][-1]:.0f}, "
                      f"bc {out['bc'][-1]:.0f}")
@@ -357,30 +378,59 @@ def knr_sweeps(cfg: KernelConfig, progress=None) -> dict:
 
 
 # the GP chapter ----------------------------------------------------------------------------
-def gp_experiments(cfg: KernelConfig, progress=None) -> dict:
-    """MILO (GP) vs MILO (KNR) vs BC on the non-KNR pendulum; d*, information gain, calibration."""
+def _gp_seed(cfg: KernelConfig, seed: int) -> dict:
+    """One seed of the GP comparison (full actuator): the exact GP and the misspecified KNR, their
+    one-step errors on the expert pool, BC, and MILO with each model."""
+    gcfg = replace(cfg, torque_limit=2.0)
+    d = make_data("pendulum_nonknr", gcfg, seed, n_offline=cfg.gp_n_offline)
+    gp = fit_gp(d["env"], d["offline"], gcfg, seed)
+    knr = fit_knr(d["env"], d["offline"], gcfg, "union")
+    s, a = d["pool"]["s"], d["pool"]["a"]
+    truth = d["env"].mean_next(s, a)
+    r = {"lengthscales": gp.kernel.lengthscales.tolist(),
+         "error_gp": float((gp.predict_mean(s, a) - truth).norm(dim=-1).mean()),
+         "error_knr": float((knr.predict_mean(s, a) - truth).norm(dim=-1).mean()),
+         "bc": run_bc(d, seed)}
+    for key, model in (("milo_gp", gp), ("milo_knr", knr)):
+        r[key] = _milo_return(d, gcfg, seed, model, True)
+    r["expert"], r["behaviour"] = d["returns"]["expert"], d["returns"]["behaviour"]
+    return r
+
+
+def gp_experiments(cfg: KernelConfig, progress=None, workers: int = 1, parts=("compare", "information", "calibration")) -> dict:
+    """MILO (GP) vs MILO (KNR) vs BC on the non-KNR pendulum, per seed (in ``workers`` processes);
+    d*, information gain and calibration.  ``parts`` picks some of the three (a chapter runs them in
+    cells of their own); the default, all three, is what the committed results hold."""
     task = "pendulum_nonknr"
     gcfg = replace(cfg, torque_limit=2.0)          # full actuator: the question here is the model class
+    unknown = set(parts) - {"compare", "information", "calibration"}
+    if unknown:
+        raise ValueError(f"parts must be among 'compare', 'information', 'calibration', got {sorted(unknown)}")
+    res = {}
+    if "compare" in parts:
+        res.update(_gp_compare(cfg, progress, workers))
+    if "information" in parts:
+        res.update(gp_information(task, gcfg))
+    if "calibration" in parts:
+        res.update(_gp_calibration(cfg))
+    return res
+
+
+def _gp_compare(cfg: KernelConfig, progress=None, workers: int = 1) -> dict:
     out = {"bc": [], "milo_gp": [], "milo_knr": [], "curves": {"milo_gp": [], "milo_knr": []}, "expert": [],
            "behaviour": [], "model_error": {"gp": [], "knr": []}, "model_return": {"milo_gp": [], "milo_knr": []}}
     kernels = []
-    for seed in cfg.seeds:
-        d = make_data(task, gcfg, seed, n_offline=cfg.gp_n_offline)
-        gp = fit_gp(d["env"], d["offline"], gcfg, seed)
-        kernels.append(gp.kernel.lengthscales.tolist())
-        knr = fit_knr(d["env"], d["offline"], gcfg, "union")
-        s, a = d["pool"]["s"], d["pool"]["a"]
-        truth = d["env"].mean_next(s, a)
-        out["model_error"]["gp"].append(float((gp.predict_mean(s, a) - truth).norm(dim=-1).mean()))
-        out["model_error"]["knr"].append(float((knr.predict_mean(s, a) - truth).norm(dim=-1).mean()))
-        out["bc"].append(run_bc(d, seed))
-        for key, model in (("milo_gp", gp), ("milo_knr", knr)):
-            r = _milo_return(d, gcfg, seed, model, True)
-            out[key].append(r["final"])
-            out["model_return"][key].append(r["model_return"])
-            out["curves"][key].append(r["curve"])
-        out["expert"].append(d["returns"]["expert"])
-        out["behaviour"].append(d["returns"]["behaviour"])
+    for seed, r in zip(cfg.seeds, per_seed(_gp_seed, cfg, workers, "GP seeds")):
+        kernels.append(r["lengthscales"])
+        out["model_error"]["gp"].append(r["error_gp"])
+        out["model_error"]["knr"].append(r["error_knr"])
+        out["bc"].append(r["bc"])
+        for key in ("milo_gp", "milo_knr"):
+            out[key].append(r[key]["final"])
+            out["model_return"][key].append(r[key]["model_return"])
+            out["curves"][key].append(r[key]["curve"])
+        out["expert"].append(r["expert"])
+        out["behaviour"].append(r["behaviour"])
         if progress:
             progress(f"GP seed {seed}: milo_gp {out['milo_gp'][-1]:.0f}, milo_knr {out['milo_knr'][-1]:.0f}, "
                      f"bc {out['bc'][-1]:.0f}")
@@ -391,15 +441,18 @@ def gp_experiments(cfg: KernelConfig, progress=None) -> dict:
     res["eval_iterations"] = [i for i in range(1, cfg.iterations + 1) if i % cfg.eval_every == 0 or i == cfg.iterations]
     res["lengthscales"] = kernels
     res["score"] = "true return of the last iterate (higher is better)"
-    res.update(gp_information(task, gcfg))
+    return res
+
+
+def _gp_calibration(cfg: KernelConfig) -> dict:
+    task, gcfg = "pendulum_nonknr", replace(cfg, torque_limit=2.0)
     cal = calibration(task, gcfg, lambda d, k: fit_gp(d["env"], d["offline"], gcfg, k), cfg.gp_n_offline,
                       max(5, cfg.calibration_draws // 2))
     cal_knr = calibration(task, gcfg, lambda d, k: fit_knr(d["env"], d["offline"], gcfg, "union"), cfg.gp_n_offline,
                           max(5, cfg.calibration_draws // 2))
-    res["calibration_violation_rate"] = cal["violation_rate"]
-    res["calibration"] = {"gp": cal, "knr_misspecified": cal_knr, "delta": cfg.delta,
-                          "beta": bayes_beta(2, cfg.delta, cfg.union_points), "union_points": cfg.union_points}
-    return res
+    return {"calibration_violation_rate": cal["violation_rate"],
+            "calibration": {"gp": cal, "knr_misspecified": cal_knr, "delta": cfg.delta,
+                            "beta": bayes_beta(2, cfg.delta, cfg.union_points), "union_points": cfg.union_points}}
 
 
 def gp_information(task: str, cfg: KernelConfig) -> dict:

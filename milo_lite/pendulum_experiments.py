@@ -13,6 +13,7 @@ from .models import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble
 from .npg import NPGConfig, PGConfig, ValueFunction
 from .pendulum import Pendulum, PendulumFeatures, cost_input
 from .pendulum_data import evaluate_policy, load_policies, make_datasets, new_policy
+from .parallel import map_jobs
 from .presets import get_preset
 
 POLICY_DIR = Path(__file__).resolve().parents[1] / "data" / "pendulum"
@@ -102,17 +103,27 @@ def run_milo(prep: dict, cfg: PendulumMiloConfig, seed: int, use_penalty: bool =
     return (h, pol) if return_policy else h
 
 
-def run_all(cfg: PendulumMiloConfig) -> dict:
-    out = {"bc_expert": [], "bc_offline_expert": [], "milo": [], "milo_no_penalty": [], "expert": [], "behaviour": []}
-    for seed in cfg.seeds:
-        prep = prepare(cfg, seed)
-        out["bc_expert"].append(run_bc(prep, seed, "expert"))
-        out["bc_offline_expert"].append(run_bc(prep, seed, "offline_expert"))
-        for key, pen in (("milo", True), ("milo_no_penalty", False)):
-            h = run_milo(prep, cfg, seed, pen)
-            out[key].append([r["true_return"] for r in h])
-        out["expert"].append(evaluate_policy(prep["env"], prep["policies"]["expert"])["mean"])
-        out["behaviour"].append(evaluate_policy(prep["env"], prep["policies"]["behaviour_50"], deterministic=False)["mean"])
+def _seed_runs(cfg: PendulumMiloConfig, seed: int) -> dict:
+    """One seed: BC on the expert pairs and on offline + expert, MILO's true-return curve with and
+    without the penalty, and the expert's and behaviour policy's returns."""
+    prep = prepare(cfg, seed)
+    r = {"bc_expert": run_bc(prep, seed, "expert"), "bc_offline_expert": run_bc(prep, seed, "offline_expert")}
+    for key, pen in (("milo", True), ("milo_no_penalty", False)):
+        r[key] = [h["true_return"] for h in run_milo(prep, cfg, seed, pen)]
+    r["expert"] = evaluate_policy(prep["env"], prep["policies"]["expert"])["mean"]
+    r["behaviour"] = evaluate_policy(prep["env"], prep["policies"]["behaviour_50"], deterministic=False)["mean"]
+    return r
+
+
+def run_all(cfg: PendulumMiloConfig, workers: int = 1) -> dict:
+    """:func:`_seed_runs` for every seed of ``cfg``, in ``workers`` processes (one torch thread each,
+    the same numbers as a one-thread serial loop; 1: a loop in this process), with a progress bar."""
+    if workers == 1:
+        runs = [_seed_runs(cfg, seed) for seed in cfg.seeds]
+    else:
+        runs = map_jobs(_seed_runs, [(cfg, seed) for seed in cfg.seeds], workers, progress=True, desc="seeds")
+    keys = ("bc_expert", "bc_offline_expert", "milo", "milo_no_penalty", "expert", "behaviour")
+    out = {k: [r[k] for r in runs] for k in keys}
     out["iterations"] = list(range(1, cfg.iterations + 1))
     for k in ("milo", "milo_no_penalty"):
         out[k] = np.array(out[k])

@@ -1,0 +1,49 @@
+"""Independent jobs (one seed, one task) in worker processes, results in job order.
+
+A job's result must depend on its arguments only (its own seeds and generators, no global RNG),
+so the list equals the serial one computed with the same number of torch threads: the workers
+share nothing but the file system.  Workers are spawned, not forked: a forked child inherits the
+parent's torch and OpenMP state mid-flight.
+"""
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+
+import torch
+from tqdm.auto import tqdm
+
+from .checks import integer
+
+
+def available_cores() -> int:
+    """The cores this process may use."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _set_threads(n: int) -> None:
+    torch.set_num_threads(n)
+
+
+def map_jobs(fn, jobs, workers: int | None = 1, threads: int = 1, progress: bool = False, desc: str | None = None) -> list:
+    """``[fn(*job) for job in jobs]``, each call with ``threads`` torch threads, in at most ``workers``
+    processes (None: one per core, at most one per job; 1: in this process).  ``fn`` must be a
+    module-level function (workers import it); ``progress`` shows a bar over finished jobs."""
+    jobs = [tuple(j) for j in jobs]
+    integer(threads, "threads", 1, 1024)
+    workers = min(len(jobs), available_cores()) if workers is None else integer(workers, "workers", 1, 1024)
+    if workers <= 1 or len(jobs) <= 1:
+        before = torch.get_num_threads()
+        try:
+            _set_threads(threads)
+            return [fn(*j) for j in tqdm(jobs, desc=desc, disable=not progress)]
+        finally:
+            torch.set_num_threads(before)
+    out = [None] * len(jobs)
+    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=get_context("spawn"), initializer=_set_threads,
+                             initargs=(threads,)) as pool:
+        futures = {pool.submit(fn, *j): i for i, j in enumerate(jobs)}
+        for f in tqdm(as_completed(futures), total=len(jobs), desc=desc, disable=not progress):
+            out[futures[f]] = f.result()
+    return out

@@ -27,6 +27,7 @@ from .pendulum_data import load_policies, make_datasets
 from .pendulum_experiments import run_bc, run_milo
 from .parallel import map_jobs
 from .presets import get_preset
+from . import stats
 from .rollouts import CalibratedModelEnv, rollout
 
 DATA = Path(__file__).resolve().parents[1] / "data"
@@ -174,8 +175,7 @@ def fit_gp(env: Pendulum, off: dict, cfg: KernelConfig, seed: int, beta: float |
 
 def mean_std(x) -> dict:
     """Mean and sample standard deviation (ddof = 1, the book's one convention) over seeds."""
-    x = np.asarray(x, float)
-    return {"mean": float(x.mean()), "std": float(x.std(ddof=1)) if x.size > 1 else 0.0, "values": x.tolist()}
+    return stats.mean_std(x, values=True)
 
 
 def read_results(path) -> dict:

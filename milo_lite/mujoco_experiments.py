@@ -29,6 +29,7 @@ from .models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ens
                      precision_override, resolve_precision, save_ensemble, use_master_weights)
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
 from .presets import get_preset
+from .stats import sample_std  # noqa: F401  (mx.sample_std: None for fewer than two values)
 from .utils import torch_threads
 from .valuedice import ValueDiceConfig, valuedice
 
@@ -497,12 +498,6 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir
 # ---- the statistics a summary reports -------------------------------------------------------
 # One convention everywhere: a spread over seeds is the sample standard deviation (ddof = 1).
 FALL_LEVEL = 0.15     # an evaluation below this share of the expert's return counts as a fall
-
-
-def sample_std(x) -> float | None:
-    """Sample standard deviation (ddof = 1) of the values; None for fewer than two."""
-    x = np.asarray(x, dtype=float)
-    return float(x.std(ddof=1)) if x.size >= 2 else None
 
 
 def evaluation_scores(result: dict) -> np.ndarray:

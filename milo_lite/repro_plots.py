@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from . import style
+from .stats import sample_std
 from .mujoco_experiments import METHODS, read_result
 
 BASELINES = ("bc_expert", "bc_offline_expert", "valuedice")
@@ -17,8 +18,7 @@ BASELINES = ("bc_expert", "bc_offline_expert", "valuedice")
 
 def seed_std(y):
     """Sample std (ddof = 1) over seeds (axis 0); 0 for a single seed."""
-    y = np.asarray(y, float)
-    return y.std(0, ddof=1) if len(y) > 1 else np.zeros_like(y[0]) if y.ndim > 1 else 0.0
+    return sample_std(y, axis=0, single=0.0)
 
 def load_results(folder) -> dict:
     """{method: [result dicts sorted by seed]} for the result files in one folder."""

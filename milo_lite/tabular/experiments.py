@@ -10,6 +10,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..presets import get_preset
+from ..stats import mean_std as _mean_std
 from .baselines import behaviour_cloning
 from .bounds import log_card_indicator_class, theorem1_bound
 from .mdp import (average_occupancy, behaviour_distribution, concentrability, evaluate, occupancy,
@@ -104,12 +105,6 @@ def trap_probability(problem: Problem, pi: np.ndarray) -> float:
 def suboptimality(problem: Problem, pi: np.ndarray) -> float:
     """V^pi_{P,c} - V^{pi_e}_{P,c} in the true MDP."""
     return evaluate(problem.mdp, pi) - evaluate(problem.mdp, problem.world.expert_policy())
-
-
-def _mean_std(x) -> dict:
-    x = np.asarray(x, float)
-    return {"mean": float(x.mean()), "std": float(x.std(ddof=1)) if x.size > 1 else 0.0,
-            "n": int(x.size)}
 
 
 def loglog_slope(x, y) -> float:

@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..presets import get_preset
+from ..stats import standard_error
 from .baselines import behaviour_cloning
 from .bounds import log_card_indicator_class, theorem1_bound
 from .mdp import TabularMDP, average_occupancy, concentrability, evaluate, sample_expert_data, sample_offline_counts
@@ -230,8 +231,7 @@ def one_mdp(cfg: MapConfig, seed: int, variants=VARIANTS) -> dict:
 
 
 def _mean_se(x) -> tuple:
-    x = np.asarray(x, float)
-    return float(x.mean()), float(x.std(ddof=1) / np.sqrt(x.size)) if x.size > 1 else 0.0
+    return float(np.mean(np.asarray(x, float))), standard_error(x)
 
 
 def cell(cfg: MapConfig, variants=VARIANTS, **knobs) -> dict:

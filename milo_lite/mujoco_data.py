@@ -23,6 +23,7 @@ import torch
 from .data_policies import DataPolicy
 from .envs import get_task, make
 from .checks import integer
+from .parallel import map_jobs
 from .io import MAX_ROWS, MAX_SEED, FileCheckError, file_lock, read_json, save_npz_atomic, write_json_atomic
 
 FLOAT_FIELDS = ("s", "a", "s_next", "r")
@@ -307,12 +308,7 @@ def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, off
         return _make_files(spec, preset, seed, data_dir, out, jobs, meta_pol, cpu_path, reuse, progress, command)
 
 
-def _set_threads(n: int) -> None:
-    torch.set_num_threads(n)
-
-
-def _make_one(args):
-    task, preset, seed, data_dir, kw = args
+def _make_one(task, preset, seed, data_dir, kw):
     return task, make_datasets(task, preset, seed, data_dir, **kw)
 
 
@@ -323,25 +319,9 @@ def make_all_datasets(tasks, preset: str, seed: int = 0, data_dir="data", *, wor
     {task: {file: path}}.  Each task's files are those a serial call with the same torch thread
     count writes, byte for byte: a task's data depend on its own seeds and policies only, and the
     workers share nothing but the file system (each task has its own folder and lock)."""
-    import os
-    from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import get_context
     tasks = [get_task(t).name for t in tasks]
-    integer(threads, "threads", 1, 1024)
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    workers = min(len(tasks), cores) if workers is None else integer(workers, "workers", 1, 1024)
     jobs = [(t, preset, seed, data_dir, kw) for t in tasks]
-    if workers == 1 or len(tasks) == 1:
-        before = torch.get_num_threads()
-        try:
-            _set_threads(threads)
-            return dict(_make_one(j) for j in jobs)
-        finally:
-            torch.set_num_threads(before)
-    # spawn, not fork: a forked child inherits the parent's torch and OpenMP state mid-flight
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_set_threads,
-                             initargs=(threads,)) as pool:
-        return dict(pool.map(_make_one, jobs))
+    return dict(map_jobs(_make_one, jobs, workers, threads=threads))
 
 
 def _make_files(spec, preset, seed, data_dir, out, jobs, meta_pol, cpu_path, reuse, progress, command):

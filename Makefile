@@ -18,8 +18,8 @@ $(PY):
 # pip is the fallback where uv cannot be installed.
 $(STAMP): pyproject.toml | $(PY)
 	$(PY) -m pip install --quiet "torch==2.13.0" || $(PY) -m pip install --quiet "torch>=2.1"
-	$(PY) -m pip install --quiet uv && $(PY) -m uv pip install --python $(PY) --quiet -e ".[book,dev,minari]" \
-	    || $(PY) -m pip install --quiet -e ".[book,dev,minari]"
+	$(PY) -m pip install --quiet uv && $(PY) -m uv pip install --python $(PY) --quiet -e ".[book,dev,minari,cluster]" \
+	    || $(PY) -m pip install --quiet -e ".[book,dev,minari,cluster]"
 	$(PY) -m ipykernel install --sys-prefix --name python3 >/dev/null
 	touch $(STAMP)
 

@@ -207,7 +207,7 @@ def cmd_summary(a) -> Path:
     return out
 
 
-def main(argv=None):
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run")
@@ -223,6 +223,32 @@ def main(argv=None):
         add_variant_arguments(q)
         q.add_argument("--results", default=str(ROOT / "results"))
         q.add_argument("--data-dir", default=str(ROOT / "data"))
+    return p
+
+
+def plan_run(argv) -> dict:
+    """What ``reproduce.py run ARGV`` would write, without running it: the result file, and the key
+    of the cached ensemble it fits or reuses (None for the methods without a model). Cells of a
+    sweep with the same key share one fit. Raises ValueError on options ``run`` would refuse."""
+    try:
+        a = build_parser().parse_args(["run", *argv])
+    except SystemExit:
+        raise ValueError(f"reproduce.py run refuses the options {' '.join(argv)!r}") from None
+    check_common(a)
+    preset, spec = get_preset(a.preset), get_task(a.task)
+    cfg, variant = variant_of(a, spec.name, preset)
+    out = result_folder(a, spec.name, preset, variant) / f"{a.method}_seed{a.seed}.json"
+    key = None
+    if a.method.startswith("milo"):   # the fields the ensemble cache is keyed by (mx.prepare)
+        key = (spec.name, preset, a.seed, str(Path(a.data_dir).resolve()), str(Path(a.results).resolve()),
+               cfg.offline, cfg.n_offline, cfg.ensemble_members, tuple(cfg.ensemble_hidden), cfg.ensemble_epochs,
+               cfg.ensemble_lr)
+    return {"result": out, "ensemble_key": key, "task": spec.name, "method": a.method, "seed": a.seed,
+            "preset": preset, "variant": variant}
+
+
+def main(argv=None):
+    p = build_parser()
     a = p.parse_args(argv)
     try:
         return cmd_run(a) if a.cmd == "run" else cmd_summary(a)

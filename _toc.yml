@@ -26,5 +26,6 @@ parts:
       - file: book/reproducing
   - caption: Appendices
     chapters:
+      - file: book/reproduction_log
       - file: book/appendix_performance
       - file: book/bibliography

@@ -524,7 +524,7 @@ def paired_difference(a: list[dict], b: list[dict], key: str = "normalized") -> 
         return None
     d = np.array([fa[k] - fb[k] for k in seeds])
     sd = sample_std(d)
-    return {"mean": float(d.mean()), "se": None if sd is None else sd / np.sqrt(len(d)), "n": len(d),
+    return {"mean": float(d.mean()), "se": None if sd is None else float(sd / np.sqrt(len(d))), "n": len(d),
             "seeds": seeds, "differences": d.tolist()}
 
 

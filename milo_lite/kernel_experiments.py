@@ -25,7 +25,7 @@ from .knr import KNRModel
 from .pendulum import TASKS, Pendulum
 from .pendulum_data import load_policies, make_datasets
 from .pendulum_experiments import run_bc, run_milo
-from .parallel import map_jobs
+from .parallel import per_seed
 from .presets import get_preset
 from . import stats
 from .rollouts import CalibratedModelEnv, rollout
@@ -262,14 +262,6 @@ def _knr_seed(cfg: KernelConfig, seed: int) -> dict:
         r[key] = _milo_return(d, cfg, seed, m, pen)
     r["expert"], r["behaviour"] = d["returns"]["expert"], d["returns"]["behaviour"]
     return r
-
-
-def per_seed(fn, cfg, workers: int = 1, desc: str | None = None) -> list:
-    """``[fn(cfg, seed) for seed in cfg.seeds]``; with ``workers`` > 1 in that many processes, one
-    torch thread each (the same numbers as a one-thread serial loop), with a progress bar."""
-    if workers == 1:
-        return [fn(cfg, seed) for seed in cfg.seeds]
-    return map_jobs(fn, [(cfg, seed) for seed in cfg.seeds], workers, progress=desc is not None, desc=desc)
 
 
 def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None, workers: int = 1) -> dict:

@@ -47,3 +47,12 @@ def map_jobs(fn, jobs, workers: int | None = 1, threads: int = 1, progress: bool
         for f in tqdm(as_completed(futures), total=len(jobs), desc=desc, disable=not progress):
             out[futures[f]] = f.result()
     return out
+
+
+def per_seed(fn, cfg, workers: int | None = 1, desc: str | None = None) -> list:
+    """``[fn(cfg, seed) for seed in cfg.seeds]``.  ``workers`` 1: a loop in this process with its torch
+    threads as they are; otherwise :func:`map_jobs` (one torch thread per worker, the numbers of a
+    one-thread serial loop), with a progress bar named ``desc``."""
+    if workers == 1:
+        return [fn(cfg, seed) for seed in cfg.seeds]
+    return map_jobs(fn, [(cfg, seed) for seed in cfg.seeds], workers, progress=desc is not None, desc=desc)

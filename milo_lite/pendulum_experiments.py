@@ -13,7 +13,7 @@ from .models import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble
 from .npg import NPGConfig, PGConfig, ValueFunction
 from .pendulum import Pendulum, PendulumFeatures, cost_input
 from .pendulum_data import evaluate_policy, load_policies, make_datasets, new_policy
-from .parallel import map_jobs
+from .parallel import per_seed
 from .presets import get_preset
 
 POLICY_DIR = Path(__file__).resolve().parents[1] / "data" / "pendulum"
@@ -118,10 +118,7 @@ def _seed_runs(cfg: PendulumMiloConfig, seed: int) -> dict:
 def run_all(cfg: PendulumMiloConfig, workers: int = 1) -> dict:
     """:func:`_seed_runs` for every seed of ``cfg``, in ``workers`` processes (one torch thread each,
     the same numbers as a one-thread serial loop; 1: a loop in this process), with a progress bar."""
-    if workers == 1:
-        runs = [_seed_runs(cfg, seed) for seed in cfg.seeds]
-    else:
-        runs = map_jobs(_seed_runs, [(cfg, seed) for seed in cfg.seeds], workers, progress=True, desc="seeds")
+    runs = per_seed(_seed_runs, cfg, workers, "seeds")
     keys = ("bc_expert", "bc_offline_expert", "milo", "milo_no_penalty", "expert", "behaviour")
     out = {k: [r[k] for r in runs] for k in keys}
     out["iterations"] = list(range(1, cfg.iterations + 1))

@@ -7,7 +7,7 @@ import torch
 
 from milo_lite import kernel_experiments as ke
 from milo_lite import pendulum_experiments as pe
-from milo_lite.parallel import map_jobs
+from milo_lite.parallel import map_jobs, per_seed
 
 
 def _tiny_kernel_cfg():
@@ -21,11 +21,11 @@ def test_workers_equal_a_one_thread_serial_loop(fn):
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        serial = ke.per_seed(fn, cfg, workers=1)
+        serial = per_seed(fn, cfg, workers=1)
         alone = fn(cfg, 1)                     # no state carried from seed 0 to seed 1
     finally:
         torch.set_num_threads(before)
-    pooled = ke.per_seed(fn, cfg, workers=2)
+    pooled = per_seed(fn, cfg, workers=2)
     # JSON text: the curves hold NaN between evaluations, and NaN != NaN
     assert json.dumps(pooled) == json.dumps(serial)
     assert json.dumps(alone) == json.dumps(serial[1])

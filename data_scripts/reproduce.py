@@ -21,6 +21,7 @@ normalised scores over the seeds found, with the paper's number beside ours wher
 from __future__ import annotations
 
 import argparse
+import json
 import re
 import time
 from pathlib import Path
@@ -239,10 +240,9 @@ def plan_run(argv) -> dict:
     cfg, variant = variant_of(a, spec.name, preset)
     out = result_folder(a, spec.name, preset, variant) / f"{a.method}_seed{a.seed}.json"
     key = None
-    if a.method.startswith("milo"):   # the fields the ensemble cache is keyed by (mx.prepare)
-        key = (spec.name, preset, a.seed, str(Path(a.data_dir).resolve()), str(Path(a.results).resolve()),
-               cfg.offline, cfg.n_offline, cfg.ensemble_members, tuple(cfg.ensemble_hidden), cfg.ensemble_epochs,
-               cfg.ensemble_lr)
+    if a.method.startswith("milo"):   # the data's place and mx.prepare's ensemble cache fields
+        key = (preset, str(Path(a.data_dir).resolve()), str(Path(a.results).resolve()), cfg.n_offline,
+               json.dumps(mx.ensemble_identity(spec.name, cfg, a.seed), sort_keys=True))
     return {"result": out, "ensemble_key": key, "task": spec.name, "method": a.method, "seed": a.seed,
             "preset": preset, "variant": variant}
 

@@ -249,11 +249,22 @@ def main_offline(task: str) -> str:
     return "behaviour_25" if get_task(task).name == "Hopper" else "behaviour_50"
 
 
+def ensemble_identity(task: str, cfg: ReproConfig, seed: int) -> dict:
+    """The settings one seed's ensemble fit depends on besides its data: the cache key of
+    :func:`prepare` holds them (with the data's size and digests), and a sweep groups its cells
+    onto one fit by them (``reproduce.plan_run``)."""
+    spec = get_task(task)
+    fit = EnsembleFitConfig(epochs=cfg.ensemble_epochs, lr=cfg.ensemble_lr, split_seed=seed)
+    return {"task": spec.name, "level": main_offline(spec.name) if cfg.offline == "main" else cfg.offline,
+            "seed": seed, "members": cfg.ensemble_members, "hidden": list(cfg.ensemble_hidden), "fit": asdict(fit)}
+
+
 def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data", cache_dir=None,
             device=None, need_model: bool = True, progress: bool = False) -> dict:
     """Data (offline, expert pairs, expert pool) and the fitted ensemble for one seed."""
     spec = get_task(task)
-    level = main_offline(spec.name) if cfg.offline == "main" else cfg.offline
+    ident = ensemble_identity(spec.name, cfg, seed)
+    level = ident["level"]
     d = mujoco_data.load_task_data(spec.name, preset, data_dir, ("expert_pool", f"offline_{level}"))
     off = d[f"offline_{level}"]
     n = len(off["s"]) if cfg.n_offline is None else min(cfg.n_offline, len(off["s"]))
@@ -277,21 +288,19 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
               "s_next": torch.as_tensor(pool["s_next"][idx])}   # s' only for ValueDICE
     expert_bc = {"s": torch.as_tensor(pool["s"][bc_idx]), "a": torch.as_tensor(pool["a"][bc_idx])}
     ens, fit_info = None, None
-    fit_cfg = EnsembleFitConfig(epochs=cfg.ensemble_epochs, lr=cfg.ensemble_lr, split_seed=seed)
+    fit_cfg = EnsembleFitConfig(**ident["fit"])
     fresh = DynamicsEnsemble(spec.obs_dim, spec.act_dim, cfg.ensemble_members, cfg.ensemble_hidden,
                              member_seeds=[1000 * seed + k for k in range(cfg.ensemble_members)])
     if device is not None:
         fresh = fresh.to(device)
-    fit_key = asdict(fit_cfg)
+    fit_key = dict(ident["fit"])
     if not use_master_weights(fit_cfg.master_weights, fresh, resolve_precision(fit_cfg.precision, fresh.device)):
         del fit_key["master_weights"]     # trains as before the option existed: the same key as then
     if fit_cfg.precision == "auto" and precision_override():
         # MILO_PRECISION forces another dtype than the hardware's: never meet a model fitted in the other
         fit_key["resolved_precision"] = precision_name(resolve_precision("auto", fresh.device), fresh.device)
     # the cache is keyed by the data's digests and the whole fit: new data never meets an old model
-    key = json.dumps({"task": spec.name, "level": level, "n": n, "seed": seed, "data_sha256": off["meta"].get("sha256"),
-                      "members": cfg.ensemble_members, "hidden": list(cfg.ensemble_hidden),
-                      "fit": fit_key}, sort_keys=True)
+    key = json.dumps({**ident, "n": n, "data_sha256": off["meta"].get("sha256"), "fit": fit_key}, sort_keys=True)
     path = None
     if cache_dir is not None:
         path = Path(cache_dir) / f"ensemble_{hashlib.sha256(key.encode()).hexdigest()[:16]}.pt"

@@ -9,16 +9,16 @@ from pathlib import Path
 import numpy as np
 
 from . import style
-from .stats import sample_std
 from .mujoco_experiments import METHODS, read_result
+from .stats import sample_std
 
 BASELINES = ("bc_expert", "bc_offline_expert", "valuedice")
-
 
 
 def seed_std(y):
     """Sample std (ddof = 1) over seeds (axis 0); 0 for a single seed."""
     return sample_std(y, axis=0, single=0.0)
+
 
 def load_results(folder) -> dict:
     """{method: [result dicts sorted by seed]} for the result files in one folder."""
@@ -29,6 +29,14 @@ def load_results(folder) -> dict:
         if files:
             out[m] = [read_result(f) for f in files]
     return out
+
+
+def load_variant(results_dir, task: str, name: str = "", preset: str = "cpu", by_seed: bool = False) -> dict:
+    """The results of one folder ``results_dir/<task>/<preset>/<name>/`` ('' is the main runs):
+    {method: [results sorted by seed]}, or with ``by_seed`` {method: {seed: result}}; {} where the
+    folder holds none."""
+    runs = load_results(Path(results_dir) / task / preset / name)
+    return {m: {r["seed"]: r for r in rs} for m, rs in runs.items()} if by_seed else runs
 
 
 def final_scores(results: dict, key: str = "normalized") -> dict:

@@ -29,7 +29,7 @@ from .models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ens
                      precision_override, resolve_precision, save_ensemble, use_master_weights)
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
 from .presets import get_preset
-from .stats import sample_std  # noqa: F401  (mx.sample_std: None for fewer than two values)
+from .stats import sample_std
 from .utils import torch_threads
 from .valuedice import ValueDiceConfig, valuedice
 

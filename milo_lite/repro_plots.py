@@ -4,15 +4,21 @@ Every number plotted here is read from a result file written by ``data_scripts/r
 """
 from __future__ import annotations
 
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from . import style
+from .data_policies import load_policies
+from .envs import TASKS
 from .mujoco_experiments import METHODS, read_result
 from .stats import sample_std
 
 BASELINES = ("bc_expert", "bc_offline_expert", "valuedice")
+# the penalty-weight study's larger lambda per task (Hopper: the authors' code's value; Walker2d:
+# about the same share of the cost); chosen before the runs, not by their returns
+LARGER_LAMBDA = {"Hopper": 2.5e-3, "Walker2d": 1e-3}
 
 
 def seed_std(y):
@@ -37,6 +43,45 @@ def load_variant(results_dir, task: str, name: str = "", preset: str = "cpu", by
     folder holds none."""
     runs = load_results(Path(results_dir) / task / preset / name)
     return {m: {r["seed"]: r for r in rs} for m, rs in runs.items()} if by_seed else runs
+
+
+def load_all(results_dir, preset: str = "cpu") -> dict:
+    """{task: {method: [results by seed]}} of the main runs, for the tasks that have any."""
+    by_task = {t: load_results(Path(results_dir) / t / preset) for t in TASKS}
+    return {t: r for t, r in by_task.items() if r}
+
+
+@lru_cache(maxsize=None)
+def _policies(data_dir: str, task: str) -> dict:
+    return load_policies(task, data_dir)["policies"]
+
+
+def relative_return(data_dir, task: str, level: str) -> float:
+    """A committed data policy's return over the expert's (``data/<task>/policies.json``)."""
+    p = _policies(str(data_dir), task)
+    return p[level]["return_mean"] / p["expert"]["return_mean"]
+
+
+def same_seeds(runs: list, ref: list) -> list:
+    """The runs whose seed is among ref's: a variant run on fewer seeds is compared on those seeds."""
+    keep = {r["seed"] for r in ref}
+    return [r for r in runs if r["seed"] in keep]
+
+
+def penalty_share(runs: list, lam: float) -> float:
+    """lambda * mean b over the mean |cost|, the last 10 iterations, mean over seeds."""
+    return float(np.mean([lam * np.mean([c["mean_penalty"] for c in r["curve"][-10:]])
+                          / np.mean([abs(c["mean_cost"]) for c in r["curve"][-10:]]) for r in runs]))
+
+
+def late_evals(runs: list, after: int = 100, key: str = "return_mean", until=np.inf) -> list:
+    """Per run, at its evaluations after iteration ``after`` (up to ``until``): the return over the
+    expert's, or another curve field as it is."""
+    out = []
+    for r in runs:
+        scale = r["expert_return"] if key == "return_mean" else 1.0
+        out.append([c[key] / scale for c in evaluated(r["curve"]) if after < c["iteration"] <= until])
+    return out
 
 
 def final_scores(results: dict, key: str = "normalized") -> dict:

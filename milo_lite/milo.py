@@ -7,6 +7,7 @@
         roll pi out in the ensemble from offline/expert start states   (no simulator)
         w_t   = closed-form MMD discriminator of the rollouts against D_e
         c     = (1 - lambda) w_t^T phi(s,a) + lambda b(s,a);  reward = -c
+                (offline RL: a known cost c(s,a,s') in place of w_t^T phi)
         theta <- NPG step on the reward with the BC regulariser on D_e; critic fit
         log; evaluate (callback, reporting only); checkpoint
 
@@ -93,7 +94,7 @@ class Milo:
     def __init__(self, model, offline: dict, expert: dict, policy: GaussianPolicy,
                  value: ValueFunction, cfg: MiloConfig, terminated_fn=None, eval_fn=None,
                  out_dir=None, max_state_norm: float | None = None, cost_input_fn=None,
-                 bc_expert: dict | None = None, initial_states=None):
+                 bc_expert: dict | None = None, initial_states=None, known_cost_fn=None):
         positive(cfg.iterations, "iterations")
         positive(cfg.rollouts_per_iter, "rollouts_per_iter")
         if cfg.min_samples is not None:
@@ -133,6 +134,15 @@ class Milo:
             self.penalty = SigmaPenalty(model)
             self.env = CalibratedModelEnv(model, self.penalty, cfg.horizon, terminated_fn, max_state_norm,
                                           cfg.action_clip)
+        # None: imitation, the MMD discriminator's f as the cost; a function (s, a, s') -> c of shape (B, T):
+        # offline RL with a known cost in f's place, the same model, penalty and NPG (paper,
+        # "Specialization to offline RL": argmin_pi E_{d^pi_P_hat}[c + b])
+        if known_cost_fn is not None and not callable(known_cost_fn):
+            raise TypeError(f"known_cost_fn must be a function (s, a, s_next) -> cost, got {type(known_cost_fn).__name__}")
+        if known_cost_fn is not None and cfg.cost_clip != "none":
+            raise ValueError(f"cost_clip={cfg.cost_clip!r} clamps the imitation term; a known cost is used as it is "
+                             "(cost_clip='none')")
+        self.known_cost_fn = known_cost_fn
         # the discriminator's input: [s, a] by default; a task may map it (e.g. angles to cos/sin)
         self.cost_input = cost_input_fn or (lambda s, a: torch.cat([s, a], dim=-1))
         x_e = self.cost_input(self.exp_s, self.exp_a)
@@ -222,9 +232,15 @@ class Milo:
         cfg = self.cfg
         batch = self.sample()
         m = batch.mask.bool()
-        phi = self.rff(self.cost_input(batch.s, clip_action(batch.a, cfg.action_clip)))   # (B, T, D)
-        w = mmd.discriminator(phi[m], self.phi_expert, cfg.normalize_w)
-        f = phi @ w
+        a = clip_action(batch.a, cfg.action_clip)
+        phi = self.rff(self.cost_input(batch.s, a))   # (B, T, D)
+        if self.known_cost_fn is None:
+            w = mmd.discriminator(phi[m], self.phi_expert, cfg.normalize_w)
+            f = phi @ w
+        else:        # offline RL: the known cost; the MMD to D_e is still logged
+            f = self.known_cost_fn(batch.s, a, batch.s_next)
+            if f.shape != m.shape:
+                raise ValueError(f"known_cost_fn returned shape {tuple(f.shape)}, expected {tuple(m.shape)} (B, T)")
         b = batch.extra["penalty"] if cfg.use_penalty else torch.zeros_like(f)
         cost = mmd.milo_cost(f, b, cfg.lambda_penalty, cfg.cost_clip)
         info = policy_update(self.policy, self.value, batch, -cost, cfg.npg, cfg.pg,

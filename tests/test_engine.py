@@ -599,3 +599,40 @@ def test_bf16_emulated_training_follows_native_bf16(monkeypatch):
     gap_emu = np.abs(emu - nat).max()       # measured: 0 (bit-equal) on a Xeon with AMX
     gap_32 = np.abs(np.array(r32.best_holdout_mse) - nat).max()      # measured: about 1%
     assert gap_emu <= 2e-3 * nat.max() and gap_emu < gap_32
+
+
+def test_a_known_cost_takes_the_discriminators_place_and_the_loop_minimises_it():
+    """Offline RL through the same loop: the cost is (1 - lambda) c + lambda b with the known c, c
+    sees the clipped action and the model's next state, and NPG steps lower E[c] in the model."""
+    seen = []
+
+    def constant(s, a, s2):
+        seen.append((a, s2))
+        return torch.full(a.shape[:-1], 0.25)
+    s, a, s2 = toy_transitions(300)
+    ens = DynamicsEnsemble(3, 1, 2, hidden=(16,), member_seeds=[1, 2])
+    fit_ensemble(ens, s, a, s2, EnsembleFitConfig(epochs=3, lr=1e-3))
+
+    def loop(cost_fn, **kw):
+        cfg = MiloConfig(iterations=kw.pop("iterations", 1), rollouts_per_iter=16, horizon=5, n_features=32,
+                         progress=False, bc_warm_start=BCConfig(epochs=0), npg=NPGConfig(max_kl=0.05, cg_iters=5, bc_coef=0.0),
+                         expert_start_fraction=0.0, **kw)
+        return Milo(ens, {"s": s, "a": a}, {"s": s[:40], "a": a[:40]}, GaussianPolicy(3, 1, generator=torch.Generator().manual_seed(0)),
+                    ValueFunction(3, hidden=(16,)), cfg, known_cost_fn=cost_fn)
+    row = loop(constant, lambda_penalty=0.3, action_clip=0.5).step()
+    (a_seen, s2_seen), = seen
+    assert float(a_seen.abs().max()) <= 0.5                                   # the clipped action
+    assert row["mean_cost"] == pytest.approx(0.7 * 0.25 + 0.3 * row["mean_penalty"], rel=1e-5)
+    # the loop minimises a known quadratic cost of the action: the policy's mean action shrinks
+    quad = lambda s_, a_, s2_: ((a_ - 0.8) ** 2).sum(-1)
+    m = loop(quad, iterations=15, use_penalty=False)
+    probe = s[:200]
+    before = float(((m.policy.mean(probe).detach() - 0.8) ** 2).mean())
+    m.run()
+    assert float(((m.policy.mean(probe).detach() - 0.8) ** 2).mean()) < 0.5 * before
+    with pytest.raises(ValueError, match="shape"):
+        loop(lambda s_, a_, s2_: a_).step()                                   # (B, T, 1): not one cost per step
+    with pytest.raises(ValueError, match="cost_clip"):
+        loop(quad, cost_clip="authors")
+    with pytest.raises(TypeError, match="known_cost_fn"):
+        loop(3.0)

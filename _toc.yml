@@ -24,6 +24,10 @@ parts:
       - file: book/data
       - file: book/neural_milo
       - file: book/reproducing
+  - caption: Offline RL
+    numbered: true
+    chapters:
+      - file: book/offline_rl
   - caption: Appendices
     chapters:
       - file: book/reproduction_log

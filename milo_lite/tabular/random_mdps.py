@@ -50,13 +50,20 @@ class RandomWorld:
 
 def optimal_policy(mdp: TabularMDP) -> np.ndarray:
     """argmin_pi V^pi by backward induction; deterministic, ties to the lowest action index."""
-    V = np.zeros(mdp.S)
-    pi = np.zeros((mdp.H, mdp.S, mdp.A))
-    for t in range(mdp.H - 1, -1, -1):
-        Q = mdp.cost + mdp.P @ V
+    return plan(mdp.P, mdp.cost, mdp.H)
+
+
+def plan(P: np.ndarray, cost: np.ndarray, H: int) -> np.ndarray:
+    """Backward induction for a (possibly sub-stochastic) kernel P (S, A, S) and any cost (S, A):
+    the deterministic argmin policy, shape (H, S, A), ties to the lowest action index."""
+    S, A = cost.shape
+    V = np.zeros(S)
+    pi = np.zeros((H, S, A))
+    for t in range(H - 1, -1, -1):
+        Q = cost + P @ V
         best = Q.argmin(axis=1)
-        pi[t, np.arange(mdp.S), best] = 1.0
-        V = Q[np.arange(mdp.S), best]
+        pi[t, np.arange(S), best] = 1.0
+        V = Q[np.arange(S), best]
     return pi
 
 

@@ -74,13 +74,3 @@ class SigmaPenalty:
 
     def __call__(self, s, a) -> torch.Tensor:
         return self.from_sigma(self.model.sigma(s, a))
-
-
-class TabularPenalty:
-    """b(s, a) = H min(sigma(s, a), 2) on integer states and actions."""
-
-    def __init__(self, sigma: np.ndarray, H: int):
-        self.table = H * np.minimum(np.asarray(sigma, float), 2.0)
-
-    def __call__(self, s, a):
-        return self.table[np.asarray(s), np.asarray(a)]

@@ -248,7 +248,7 @@ def test_trpo_step_respects_the_kl_bound():
 @pytest.mark.slow
 def test_npg_on_true_pendulum_is_within_10_percent_of_cem_planner():
     from milo_lite.npg import policy_update
-    from milo_lite.planners import cem_mpc_returns
+    from planners import cem_mpc_returns   # the reference planner lives with the tests
     torch.set_num_threads(2)
     g = torch.Generator().manual_seed(0)
     env = Pendulum()
@@ -498,12 +498,6 @@ def test_quantile_bandwidth_matches_all_pairs():
     exact = float(torch.quantile(all_pairs, 0.2))
     est = mmd.quantile_bandwidth(x, 0.2, n_pairs=200_000, generator=g)
     assert abs(est - exact) < 0.02 * exact
-
-
-def test_tabular_sigma_fits_the_penalty_interface():
-    from milo_lite.penalties import TabularPenalty
-    pen = TabularPenalty(np.array([[0.5, 3.0], [0.1, 0.0]]), H=4)
-    assert np.allclose(pen(np.array([0, 0, 1]), np.array([0, 1, 0])), [2.0, 8.0, 0.4])
 
 
 def test_precision_follows_milo_precision_and_the_cpu(monkeypatch):

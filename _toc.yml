@@ -9,15 +9,15 @@ parts:
       - file: book/covariate_shift
       - file: book/tabular_milo
       - file: book/random_mdps
-  - caption: The practical algorithm
-    numbered: true
-    chapters:
-      - file: book/practical_milo
   - caption: Calibrated models beyond tables
     numbered: true
     chapters:
       - file: book/knr
       - file: book/gp
+  - caption: The practical algorithm
+    numbered: true
+    chapters:
+      - file: book/practical_milo
   - caption: MILO on MuJoCo
     numbered: true
     chapters:

@@ -6,11 +6,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.stats import spearmanr
 
 from .bc import BCConfig, behaviour_cloning
+from .coverage import gaussian_l1
 from .milo import Milo, MiloConfig
 from .models import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble
 from .npg import NPGConfig, PGConfig, ValueFunction
+from .penalties import max_pairwise_discrepancy
 from .pendulum import Pendulum, PendulumFeatures, cost_input
 from .pendulum_data import evaluate_policy, load_policies, make_datasets, new_policy
 from .parallel import per_seed
@@ -125,3 +128,48 @@ def run_all(cfg: PendulumMiloConfig, workers: int = 1) -> dict:
     for k in ("milo", "milo_no_penalty"):
         out[k] = np.array(out[k])
     return out
+
+
+REGIONS = ("offline data", "expert pairs", "uniform over the box")
+
+
+def ensemble_calibration(prep: dict, n_points: int = 2000, seed: int = 0) -> dict:
+    """Is the ensemble's disagreement a calibrated sigma?  Checked as the KNR's and GP's are, against
+    the pendulum's exact mean dynamics, per region of (s, a): offline pairs, the expert pairs, and
+    uniform draws over the box.  Per point: the model's error ||mean_i g_i(s, a) - E[s' | s, a]||_2,
+    the disagreement D = max_{i<j} ||g_i - g_j||_2 and ||P_hat - P||_1 for the model's mean.  Per
+    region: the share of points whose error exceeds D, the factor c that D needs to cover 95% of
+    the errors (c * D >= error), the Spearman rank correlation of D with the error, medians."""
+    env, ens = prep["env"], prep["ensemble"]
+    g = torch.Generator().manual_seed(seed)
+    off = torch.randperm(len(prep["offline"]["s"]), generator=g)[:n_points]
+    u = torch.rand(n_points, 3, generator=g)
+    box_s = torch.stack([(2 * u[:, 0] - 1) * np.pi, (2 * u[:, 1] - 1) * 8], -1)
+    box_a = (2 * u[:, 2:] - 1) * env.cfg.max_torque
+    points = {REGIONS[0]: (prep["offline"]["s"][off], prep["offline"]["a"][off]),
+              REGIONS[1]: (prep["expert"]["s"], prep["expert"]["a"]),
+              REGIONS[2]: (box_s, box_a)}
+    out = {}
+    for name, (s, a) in points.items():
+        s, a = s.float(), a.float()
+        pred = ens.predict(s, a)
+        mean, true = pred.mean(0), env.mean_next(s, a)
+        err = (mean - true).norm(dim=-1).double()
+        d = max_pairwise_discrepancy(pred).double()
+        ratio = err / d.clamp(min=1e-12)
+        out[name] = {"n": len(s), "violation_rate": float((err > d).double().mean()),
+                     "c95": float(torch.quantile(ratio, 0.95)), "spearman": float(spearmanr(d, err)[0]),
+                     "median_error": float(err.median()), "median_disagreement": float(d.median()),
+                     "median_l1": float(gaussian_l1(mean, true, env.cfg.noise_std).median()),
+                     "error": err.numpy(), "disagreement": d.numpy()}
+    return out
+
+
+def calibration_seed(cfg: PendulumMiloConfig, seed: int) -> dict:
+    """:func:`ensemble_calibration` of one seed's data and ensemble."""
+    return ensemble_calibration(prepare(cfg, seed), seed=seed)
+
+
+def calibration_all(cfg: PendulumMiloConfig, workers: int | None = 1) -> list:
+    """:func:`calibration_seed` for every seed of ``cfg`` (in ``workers`` processes)."""
+    return per_seed(calibration_seed, cfg, workers, "calibration seeds")

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import fields
 import re
 import time
 from pathlib import Path
@@ -32,7 +33,6 @@ import torch
 from milo_lite import seed_everything
 from milo_lite import mujoco_experiments as mx
 from milo_lite.envs import get_task
-from milo_lite.mmd import RFF_KINDS
 from milo_lite.presets import PRESETS, get_preset
 from milo_lite.utils import command_line, versions
 from milo_lite.checks import integer
@@ -42,47 +42,17 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def add_variant_arguments(q) -> None:
-    """The options that make a variant (one experiment's change to the preset)."""
-    q.add_argument("--offline", default="main", choices=("main",) + mx.OFFLINE_LEVELS,
-                   help="offline dataset (Table 3's coverage experiment); results go to <preset>/offline_<level>/")
-    q.add_argument("--n-expert", type=int, default=None,
-                   help="expert (s, a) pairs (default: the task's); results go to <preset>/expert_pairs<N>/")
-    q.add_argument("--expert-trajectories", type=int, default=0,
-                   help="whole expert trajectories instead of pairs; results go to <preset>/expert_traj<N>/")
-    q.add_argument("--max-kl", type=float, default=None,
-                   help="NPG's KL bound (default: the preset's); results go to <preset>/max_kl<X>/")
-    q.add_argument("--plain-step", action="store_true",
-                   help="NPG takes the authors' step sqrt(delta / x'Fx) with no backtracking line search "
-                        "(quadratic-model KL delta / 2); results go to <preset>/plain_step/")
-    q.add_argument("--cg-damping", type=float, default=None,
-                   help="damping of the Fisher-vector product in NPG's conjugate gradient (default: the "
-                        "preset's 1e-4, the authors'; the paper's table: 1e-5); results go to <preset>/cg_damping<X>/")
-    q.add_argument("--lambda-penalty", type=float, default=None,
-                   help="the penalty's weight in the cost (default: the paper's per task); "
-                        "results go to <preset>/lambda<X>/")
-    q.add_argument("--reset-starts", type=float, default=None,
-                   help="share of MILO's model rollouts started from the offline episodes' first states "
-                        "(the authors: 0.8 from resets); results go to <preset>/reset_starts<X>/")
-    q.add_argument("--ensemble-epochs", type=int, default=None,
-                   help="passes over the offline data when fitting the ensemble (default: the preset's); "
-                        "results go to <preset>/ensemble_epochs<N>/")
-    q.add_argument("--iterations", type=int, default=None,
-                   help="MILO iterations, one NPG step each (default: the preset's); results go to <preset>/iterations<N>/")
-    q.add_argument("--samples-per-iter", type=int, default=None,
-                   help="model steps per MILO iteration (default: the preset's); results go to <preset>/samples<N>/")
-    q.add_argument("--fill-samples", action="store_true",
-                   help="roll out trajectories until --samples-per-iter model steps, as the authors' sampler "
-                        "(default: samples / horizon trajectories, fewer steps where they end early); "
-                        "results go to <preset>/fill_samples/")
-    q.add_argument("--clip-actions", action="store_true",
-                   help="clamp sampled actions to the action box before the model, the penalty and the cost "
-                        "(the simulator and the authors); results go to <preset>/clip_actions/")
-    q.add_argument("--state-norm", default=None, choices=mx.STATE_NORM_RULES,
-                   help="end a model rollout at ||s|| >= 1e3 ('fixed', the default) or at twice the largest "
-                        "expert-state norm ('expert', the authors); results go to <preset>/state_norm_expert/")
-    q.add_argument("--rff", default=None, choices=RFF_KINDS,
-                   help="MMD random-feature frequencies: 'gaussian' (the default, the paper's RBF kernel) or "
-                        "'uniform' (the authors' code); results go to <preset>/rff_uniform/")
+    """The options that make a variant (one experiment's change to the preset): one per field of
+    ``mx.Variant``, its help the field's docstring."""
+    docs = mx.field_docs(mx.Variant)
+    for f in fields(mx.Variant):
+        flag = f.metadata.get("flag", "--" + f.name.replace("_", "-"))
+        if f.type == "bool":
+            q.add_argument(flag, dest=f.name, action="store_true", help=docs[f.name])
+        else:
+            kind = {"int | None": int, "int": int, "float | None": float, "str": str, "str | None": str}[f.type]
+            q.add_argument(flag, dest=f.name, type=kind, default=f.default, choices=f.metadata.get("choices"),
+                           help=docs[f.name])
     q.add_argument("--tag", default=None,
                    help="not a variant but a rerun of one (e.g. on regenerated data): results go to "
                         "<preset>[/<variant>]/<TAG>/")
@@ -121,10 +91,7 @@ def load_result_run(a) -> dict:
 
 def variant_of(a, task: str, preset: str) -> tuple:
     """(config, variant folder name) of parsed variant options."""
-    return mx.variant_config(task, preset, a.offline, a.n_expert, a.expert_trajectories, a.max_kl,
-                             a.lambda_penalty, a.reset_starts, a.ensemble_epochs, a.iterations,
-                             a.samples_per_iter, a.fill_samples, a.clip_actions, a.state_norm, a.rff,
-                             a.plain_step, a.cg_damping)
+    return mx.Variant(**{f.name: getattr(a, f.name) for f in fields(mx.Variant)}).apply(task, preset)
 
 
 def result_folder(a, task: str, preset: str, variant: str) -> Path:

@@ -142,7 +142,72 @@ PAPER_MILO_SCORE = {t: PAPER_COVERAGE[t][0] for t in ("Hopper", "Walker2d", "Hal
 MAX_SAMPLES_PER_ITER = 1_000_000   # model steps in one iteration (the paper: 40 000): about 1.6 GB on Humanoid
 
 
-def variant_config(task: str, preset: str | None, offline: str = "main", n_expert: int | None = None,
+def field_docs(cls) -> dict:
+    """{field: its docstring} of a dataclass whose fields are documented by a string right below them."""
+    import ast
+    import inspect
+    import textwrap
+
+    body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body
+    out = {}
+    for a, b in zip(body, body[1:]):
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
+            out[a.target.id] = " ".join(str(b.value.value).split())
+    return out
+
+
+@dataclass(frozen=True, kw_only=True)
+class Variant:
+    """One experiment's change to a preset's configuration (defaults: none).  Each field is an option
+    of ``reproduce.py run`` (``--`` and its name with '-' for '_', unless its metadata names another
+    flag), whose help is the field's docstring; :meth:`apply` validates it and names the result
+    folder (``<preset>/<variant>/``, 'main' if nothing changes)."""
+
+    offline: str = field(default="main", metadata={"choices": ("main",) + OFFLINE_LEVELS})
+    """offline dataset (Table 3's coverage experiment); results go to <preset>/offline_<level>/"""
+    n_expert: int | None = None
+    """expert (s, a) pairs (default: the task's); results go to <preset>/expert_pairs<N>/"""
+    expert_trajectories: int = 0
+    """whole expert trajectories instead of pairs; results go to <preset>/expert_traj<N>/"""
+    max_kl: float | None = None
+    """NPG's KL bound (default: the preset's); results go to <preset>/max_kl<X>/"""
+    plain_step: bool = False
+    """NPG takes the authors' step sqrt(delta / x'Fx) with no backtracking line search (quadratic-model
+    KL delta / 2); results go to <preset>/plain_step/"""
+    cg_damping: float | None = None
+    """damping of the Fisher-vector product in NPG's conjugate gradient (default: the preset's 1e-4, the
+    authors'; the paper's table: 1e-5); results go to <preset>/cg_damping<X>/"""
+    lambda_penalty: float | None = None
+    """the penalty's weight in the cost (default: the paper's per task); results go to <preset>/lambda<X>/"""
+    reset_starts: float | None = None
+    """share of MILO's model rollouts started from the offline episodes' first states (the authors: 0.8
+    from resets); results go to <preset>/reset_starts<X>/"""
+    ensemble_epochs: int | None = None
+    """passes over the offline data when fitting the ensemble (default: the preset's); results go to
+    <preset>/ensemble_epochs<N>/"""
+    iterations: int | None = None
+    """MILO iterations, one NPG step each (default: the preset's); results go to <preset>/iterations<N>/"""
+    samples_per_iter: int | None = None
+    """model steps per MILO iteration (default: the preset's); results go to <preset>/samples<N>/"""
+    fill_samples: bool = False
+    """roll out trajectories until --samples-per-iter model steps, as the authors' sampler (default:
+    samples / horizon trajectories, fewer steps where they end early); results go to <preset>/fill_samples/"""
+    clip_actions: bool = False
+    """clamp sampled actions to the action box before the model, the penalty and the cost (the simulator
+    and the authors); results go to <preset>/clip_actions/"""
+    state_norm: str | None = field(default=None, metadata={"choices": STATE_NORM_RULES})
+    """end a model rollout at ||s|| >= 1e3 ('fixed', the default) or at twice the largest expert-state
+    norm ('expert', the authors); results go to <preset>/state_norm_expert/"""
+    rff_kind: str | None = field(default=None, metadata={"choices": RFF_KINDS, "flag": "--rff"})
+    """MMD random-feature frequencies: 'gaussian' (the default, the paper's RBF kernel) or 'uniform' (the
+    authors' code); results go to <preset>/rff_uniform/"""
+
+    def apply(self, task: str, preset: str | None) -> tuple:
+        """(the preset's config with this change, the variant's folder name)."""
+        return variant_config(task, preset, **asdict(self))
+
+
+def variant_config(task: str, preset: str | None, *, offline: str = "main", n_expert: int | None = None,
                    expert_trajectories: int = 0, max_kl: float | None = None,
                    lambda_penalty: float | None = None, reset_starts: float | None = None,
                    ensemble_epochs: int | None = None, iterations: int | None = None,

@@ -95,8 +95,8 @@ def test_reproduce_run_is_bit_identical_on_rerun(method, fake_hopper_data, tmp_p
 def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
     cfg, v = mx.variant_config("Hopper", "smoke")
     assert v == "main" and cfg == mx.config_for("Hopper", "smoke")
-    assert mx.variant_config("Hopper", "smoke", "behaviour_25")[1] == "main"      # Hopper's main level
-    cfg, v = mx.variant_config("HalfCheetah", "cpu", "random")
+    assert mx.variant_config("Hopper", "smoke", offline="behaviour_25")[1] == "main"      # Hopper's main level
+    cfg, v = mx.variant_config("HalfCheetah", "cpu", offline="random")
     assert v == "offline_random" and cfg.offline == "random"
     cfg, v = mx.variant_config("Walker2d", "cpu", expert_trajectories=1)
     assert v == "expert_traj1" and cfg.expert_trajectories == 1
@@ -138,7 +138,7 @@ def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
     with pytest.raises(ValueError, match="lambda_penalty"):
         mx.variant_config("Hopper", "cpu", lambda_penalty=1.5)
     with pytest.raises(ValueError, match="offline"):
-        mx.variant_config("Hopper", "cpu", "behaviour_99")
+        mx.variant_config("Hopper", "cpu", offline="behaviour_99")
     assert mx.paper_score("HalfCheetah", "milo", "offline_random") == 0.01
     assert mx.paper_score("Hopper", "milo", "offline_b50") is None and mx.paper_score("Hopper", "bc_expert") is None
     # Figure 2's reading; Ant's from Table 3's main-data column; none for Humanoid, which the paper's
@@ -402,3 +402,23 @@ def test_loop_departure_variants():
     assert mx.variant_config("Hopper", "cpu", cg_damping=1e-4) == (base, "main")
     with pytest.raises(ValueError, match="cg_damping"):
         mx.variant_config("Hopper", "cpu", cg_damping=-1.0)
+
+
+def test_every_committed_run_file_sits_in_the_folder_its_command_names():
+    """reproduce.py's options, parsed from each committed result file's command into mx.Variant,
+    name the folder the file is in."""
+    import importlib.util
+    import shlex
+    spec = importlib.util.spec_from_file_location("reproduce", ROOT / "data_scripts" / "reproduce.py")
+    reproduce = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(reproduce)
+    files = [f for f in (ROOT / "results").glob("*/cpu/**/*_seed*.json")
+             if "scratch" not in f.parts and "diagnostics" not in f.parts]
+    assert len(files) > 200
+    for f in files:
+        r = json.loads(f.read_text())
+        argv = shlex.split(r["command"])
+        assert argv[:3] == ["python", "data_scripts/reproduce.py", "run"], f
+        a = reproduce.build_parser().parse_args(argv[2:])
+        _, variant = reproduce.variant_of(a, a.task, "cpu")
+        assert reproduce.result_folder(a, a.task, "cpu", variant).resolve() == f.parent.resolve(), f

@@ -94,7 +94,7 @@ class Milo:
     def __init__(self, model, offline: dict, expert: dict, policy: GaussianPolicy,
                  value: ValueFunction, cfg: MiloConfig, terminated_fn=None, eval_fn=None,
                  out_dir=None, max_state_norm: float | None = None, cost_input_fn=None,
-                 bc_expert: dict | None = None, initial_states=None, known_cost_fn=None):
+                 bc_expert: dict | None = None, initial_states=None, known_cost_fn=None, penalty=None):
         positive(cfg.iterations, "iterations")
         positive(cfg.rollouts_per_iter, "rollouts_per_iter")
         if cfg.min_samples is not None:
@@ -127,13 +127,18 @@ class Milo:
         self.model = model
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.gen = torch.Generator().manual_seed(cfg.seed)
-        if isinstance(model, DynamicsEnsemble):
-            self.penalty = EnsembleDiscrepancy.fit(model, self.off_s, self.off_a, cfg.penalty_quantile)
-            self.env = ModelEnv(model, self.penalty, cfg.horizon, terminated_fn, max_state_norm, cfg.action_clip)
-        else:   # a calibrated model (KNR, GP): its own sigma is the penalty
-            self.penalty = SigmaPenalty(model)
-            self.env = CalibratedModelEnv(model, self.penalty, cfg.horizon, terminated_fn, max_state_norm,
-                                          cfg.action_clip)
+        # the penalty b(s, a): given (any Penalty: a function of (s, a) with values in [0, 1]), or the
+        # model's own: the ensemble's normalised disagreement, a calibrated model's min(sigma, 2) / 2
+        if penalty is not None and not callable(penalty):
+            raise TypeError(f"penalty must be a function (s, a) -> b, got {type(penalty).__name__}")
+        ensemble = isinstance(model, DynamicsEnsemble)
+        if penalty is None:
+            penalty = (EnsembleDiscrepancy.fit(model, self.off_s, self.off_a, cfg.penalty_quantile) if ensemble
+                       else SigmaPenalty(model))
+        self.penalty = penalty
+        # an ensemble steps one random member per trajectory; a calibrated model samples s' ~ P_hat
+        Env = ModelEnv if ensemble else CalibratedModelEnv
+        self.env = Env(model, self.penalty, cfg.horizon, terminated_fn, max_state_norm, cfg.action_clip)
         # None: imitation, the MMD discriminator's f as the cost; a function (s, a, s') -> c of shape (B, T):
         # offline RL with a known cost in f's place, the same model, penalty and NPG (paper,
         # "Specialization to offline RL": argmin_pi E_{d^pi_P_hat}[c + b])

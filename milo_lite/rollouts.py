@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .penalties import EnsembleDiscrepancy, SigmaPenalty
+from .penalties import SigmaPenalty
 
 
 def check_action_clip(c: float | None) -> float | None:
@@ -101,7 +101,7 @@ class ModelEnv:
     batched forward: the chosen member gives s', all of them give the penalty.
     """
 
-    def __init__(self, ensemble, penalty: EnsembleDiscrepancy, horizon: int, terminated_fn=None,
+    def __init__(self, ensemble, penalty, horizon: int, terminated_fn=None,
                  max_state_norm: float | None = None, action_clip: float | None = None):
         self.ensemble, self.penalty, self.horizon = ensemble, penalty, int(horizon)
         self.terminated_fn = terminated_fn
@@ -116,8 +116,10 @@ class ModelEnv:
     def step(self, s, a, generator=None):
         if self.members is None or len(self.members) != len(s):
             raise RuntimeError("call ModelEnv.start(s0) before stepping a new batch")
-        delta = self.ensemble.predict_delta(s, clip_action(a, self.action_clip))   # (E, B, ds)
-        b = self.penalty.from_predictions(delta)
+        a = clip_action(a, self.action_clip)
+        delta = self.ensemble.predict_delta(s, a)   # (E, B, ds)
+        # the ensemble's own penalty reads the members' predictions of this very step; any other is b(s, a)
+        b = self.penalty.from_predictions(delta) if hasattr(self.penalty, "from_predictions") else self.penalty(s, a)
         s2 = s + delta[self.members, torch.arange(len(s), device=s.device)]
         return s2, {"penalty": b}
 

@@ -630,3 +630,29 @@ def test_a_known_cost_takes_the_discriminators_place_and_the_loop_minimises_it()
         loop(quad, cost_clip="authors")
     with pytest.raises(TypeError, match="known_cost_fn"):
         loop(3.0)
+
+
+def test_milo_takes_a_penalty_object_and_defaults_to_the_models_own():
+    """The default penalty is the ensemble's normalised disagreement: passing it explicitly gives the
+    same run; any other b(s, a) is what the rollouts and the cost then see."""
+    s, a, s2 = toy_transitions(300)
+    ens = DynamicsEnsemble(3, 1, 2, hidden=(16,), member_seeds=[1, 2])
+    fit_ensemble(ens, s, a, s2, EnsembleFitConfig(epochs=3, lr=1e-3))
+
+    def loop(**kw):
+        cfg = MiloConfig(iterations=2, rollouts_per_iter=8, horizon=4, n_features=32, progress=False,
+                         bc_warm_start=BCConfig(epochs=0), npg=NPGConfig(max_kl=0.05, cg_iters=5))
+        return Milo(ens, {"s": s, "a": a}, {"s": s[:40], "a": a[:40]},
+                    GaussianPolicy(3, 1, generator=torch.Generator().manual_seed(0)),
+                    ValueFunction(3, hidden=(8,), generator=torch.Generator().manual_seed(1)), cfg, **kw)
+    default = loop().run()
+    explicit = loop(penalty=EnsembleDiscrepancy.fit(ens, s, a)).run()
+    assert json_rows(default) == json_rows(explicit)
+    const = loop(penalty=lambda s_, a_: torch.full((len(s_),), 0.25)).run()
+    assert all(r["mean_penalty"] == pytest.approx(0.25) for r in const)
+    with pytest.raises(TypeError, match="penalty"):
+        loop(penalty=0.25)
+
+
+def json_rows(rows):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]

@@ -176,3 +176,33 @@ def test_a_table_printed_by_a_cell_renders_as_a_table(tmp_path):
     page = (tmp_path / "_build" / "html" / "index.html").read_text()
     import re
     assert page.count("<table") == 1 and re.search(r"<td[^>]*>\s*(<p>)?Hopper", page), r.stdout[-1500:]
+
+
+def test_chapter_times_times_every_code_cell_of_a_chapter(tmp_path):
+    import importlib.util
+    import json
+
+    import nbformat
+    spec = importlib.util.spec_from_file_location("chapter_times", ROOT / "data_scripts" / "chapter_times.py")
+    ct = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ct)
+    assert ct.chapters()[0] == "book/introduction" and "book/offline_rl" in ct.chapters()
+    out = tmp_path / "times.json"
+    ct.main(["--only", "introduction", "--out", str(out)])
+    r = json.loads(out.read_text())["chapters"]["introduction"]
+    nb = nbformat.read(ROOT / "book" / "introduction.ipynb", as_version=4)
+    assert r["cells"] == sum(c.cell_type == "code" for c in nb.cells)
+    assert 0 < r["slowest_cell_s"] <= r["wall_s"] and r["cells_over_60s"] == []
+    with pytest.raises(SystemExit, match="no chapter named"):
+        ct.main(["--only", "nope", "--out", str(out)])
+
+
+def test_the_diagrams_draw_what_their_captions_name():
+    from milo_lite import diagrams
+    texts = lambda fig: " ".join(t.get_text() for ax in fig.axes for t in ax.texts)
+    pipe = texts(diagrams.pipeline())
+    for word in ("offline data", "expert pairs", "model", "penalty", "rollouts", "cost", "NPG", "policy", "simulator"):
+        assert word in pipe, word
+    cliff = diagrams.cliff_world(n_good=4)
+    assert all(f"$s_{k}$" in texts(cliff) for k in range(1, 5)) and "$B$" in texts(cliff)
+    assert "expert action: cost 0" in texts(cliff) and "slip: cost 1" in texts(cliff)

@@ -4,8 +4,7 @@ each cell timed, one JSON result file written.
     python data_scripts/chapter_times.py --out results/chapter_times.json
 
 The file records the command, preset, CPU, library versions and wall time, and per chapter the
-whole run's wall time, its slowest cell and the cells over 60 s (a chapter's first cell includes
-the kernel's start).  Times depend on the machine and on what else runs on it: the file says
+whole run's wall time (the kernel's start included), its slowest cell and the cells over 60 s.  Times depend on the machine and on what else runs on it: the file says
 which machine; run it with nothing else running.
 """
 from __future__ import annotations
@@ -56,6 +55,9 @@ def main(argv=None) -> dict:
     p.add_argument("--only", nargs="+", default=None, help="these chapters only (names as in the toc, e.g. knr)")
     a = p.parse_args(argv)
     names = chapters()
+    if a.only and Path(a.out).resolve() == (ROOT / "results" / "chapter_times.json").resolve():
+        raise SystemExit("chapter_times.py: --only writes a partial table; give it an --out other than "
+                         "results/chapter_times.json")
     if a.only:
         unknown = set(a.only) - {n.split("/")[-1] for n in names}
         if unknown:

@@ -25,7 +25,7 @@ def _arrow(ax, p, q, text=None, rad=0.0, color="#333333"):
 
 def pipeline():
     """Offline data -> model and penalty -> model rollouts -> MMD cost -> NPG + BC -> policy, and
-    the loop back into the model; the simulator only scores the final policy."""
+    the policy back into the next iteration's rollouts; the simulator only scores the final policy."""
     fig, ax = style.subplots(width=7.0, height=2.5)
     ax.set(xlim=(0, 11), ylim=(0, 3.2))
     ax.axis("off")

@@ -141,7 +141,8 @@ class Milo:
         self.env = Env(model, self.penalty, cfg.horizon, terminated_fn, max_state_norm, cfg.action_clip)
         # None: imitation, the MMD discriminator's f as the cost; a function (s, a, s') -> c of shape (B, T):
         # offline RL with a known cost in f's place, the same model, penalty and NPG (paper,
-        # "Specialization to offline RL": argmin_pi E_{d^pi_P_hat}[c + b])
+        # "Specialization to offline RL": argmin_pi E_{d^pi_P_hat}[c + b]; with npg.bc_coef = 0 and
+        # expert_start_fraction = 0 no expert data reaches the policy)
         if known_cost_fn is not None and not callable(known_cost_fn):
             raise TypeError(f"known_cost_fn must be a function (s, a, s_next) -> cost, got {type(known_cost_fn).__name__}")
         if known_cost_fn is not None and cfg.cost_clip != "none":

@@ -15,11 +15,10 @@ from dataclasses import replace
 import numpy as np
 
 from .baselines import behaviour_cloning
-from .mdp import TabularMDP, average_occupancy, concentrability, evaluate, sample_expert_data, sample_offline_counts
+from .mdp import TabularMDP, average_occupancy, concentrability, evaluate
 from .milo import empirical_distribution
 from .model import EmpiricalModel, penalty
-from .random_mdps import (WORLD_KNOBS, MapConfig, Variant, _mean_se, halt_mdp, milo_policy, offline_distribution,
-                          plan, random_world)
+from .random_mdps import MapConfig, Variant, _mean_se, draw, halt_mdp, milo_policy, plan
 
 
 def rl_bound(d_star: np.ndarray, sigma: np.ndarray, H: int) -> float:
@@ -49,13 +48,8 @@ def one_mdp(cfg: MapConfig, seed: int, variants=RL_VARIANTS) -> dict:
     """Suboptimality V^pi - V^{pi*} in the true MDP of offline RL (each variant), MILO (HALT, the
     theory's penalty), BC on the expert pairs and the behaviour policy, on MDP ``seed``'s data (the
     expert is pi*), with the RL bound and C^{pi*}."""
-    rng = np.random.default_rng(seed)
-    w = random_world(rng, **{k: getattr(cfg, k) for k in WORLD_KNOBS})
+    w, rho, model, sigma, es, ea = draw(cfg, seed)
     mdp = w.mdp
-    rho = offline_distribution(w, rng, expert_weight=cfg.expert_weight, other_share=cfg.other_share)
-    model = EmpiricalModel(sample_offline_counts(mdp, rho, cfg.n_o, rng), cfg.lam)
-    sigma = model.sigma(cfg.delta)
-    es, ea = sample_expert_data(mdp, w.expert, cfg.n_e, rng)
     v_star = evaluate(mdp, w.expert)
     sub = lambda pi: evaluate(mdp, pi) - v_star    # noqa: E731
     # the behaviour policy: rho's conditional over actions (uniform where rho never visits)

@@ -213,16 +213,22 @@ def config_for_preset(preset: str | None = None) -> MapConfig:
     return MapConfig(n_mdps=100)
 
 
+def draw(cfg: MapConfig, seed: int) -> tuple:
+    """MDP ``seed``'s world, offline distribution, model, sigma and expert pairs, in that order
+    from one generator (every experiment on the random MDPs starts here)."""
+    rng = np.random.default_rng(seed)
+    w = random_world(rng, **{k: getattr(cfg, k) for k in WORLD_KNOBS})
+    rho = offline_distribution(w, rng, expert_weight=cfg.expert_weight, other_share=cfg.other_share)
+    model = EmpiricalModel(sample_offline_counts(w.mdp, rho, cfg.n_o, rng), cfg.lam)
+    es, ea = sample_expert_data(w.mdp, w.expert, cfg.n_e, rng)
+    return w, rho, model, model.sigma(cfg.delta), es, ea
+
+
 def one_mdp(cfg: MapConfig, seed: int, variants=VARIANTS) -> dict:
     """Suboptimality V^pi - V^{pi_e} (true MDP) of BC and each variant on MDP ``seed`` under ``cfg``,
     with Theorem 1's bound and C^{pi_e}."""
-    rng = np.random.default_rng(seed)
-    w = random_world(rng, **{k: getattr(cfg, k) for k in WORLD_KNOBS})
+    w, rho, model, sigma, es, ea = draw(cfg, seed)
     mdp = w.mdp
-    rho = offline_distribution(w, rng, expert_weight=cfg.expert_weight, other_share=cfg.other_share)
-    model = EmpiricalModel(sample_offline_counts(mdp, rho, cfg.n_o, rng), cfg.lam)
-    sigma = model.sigma(cfg.delta)
-    es, ea = sample_expert_data(mdp, w.expert, cfg.n_e, rng)
     d_e = empirical_distribution(mdp.S, mdp.A, es, ea)
     v_e = evaluate(mdp, w.expert)
     sub = lambda pi: evaluate(mdp, pi) - v_e    # noqa: E731

@@ -249,18 +249,30 @@ def calibration(task: str, cfg: KernelConfig, make_model, n_offline: int, draws:
 
 
 # the KNR chapter -------------------------------------------------------------------------
-def _knr_seed(cfg: KernelConfig, seed: int) -> dict:
-    """One seed of the KNR comparison: data, the fitted KNR, BC and MILO with and without b."""
+KNR_ARMS = ("milo", "milo_no_penalty")
+
+
+def _knr_seed(cfg: KernelConfig, seed: int, arm: str | None = None) -> dict:
+    """One seed of the KNR comparison: data, the fitted KNR, BC and MILO with and without b.
+
+    ``arm`` 'milo' (with the data's statistics and BC) or 'milo_no_penalty' runs one half; each half
+    draws the same data and fits the same KNR, so the two halves together equal the whole."""
+    if arm not in (None,) + KNR_ARMS:
+        raise ValueError(f"arm must be one of {KNR_ARMS} or None, got {arm!r}")
     d = make_data("pendulum", cfg, seed)
     m = fit_knr(d["env"], d["offline"], cfg)
-    c = relative_condition_number(second_moment(d["env"].features(d["pool"]["s"], d["pool"]["a"])),
-                                  second_moment(d["env"].features(d["offline"]["s"], d["offline"]["a"])))
-    r = {"beta": m.beta, "rcn": c.value,
-         "share_beyond": float((d["pool"]["a"].abs() > cfg.torque_limit + 1e-6).double().mean()),
-         "bc": run_bc(d, seed)}
+    r = {}
+    if arm in (None, "milo"):
+        c = relative_condition_number(second_moment(d["env"].features(d["pool"]["s"], d["pool"]["a"])),
+                                      second_moment(d["env"].features(d["offline"]["s"], d["offline"]["a"])))
+        r = {"beta": m.beta, "rcn": c.value,
+             "share_beyond": float((d["pool"]["a"].abs() > cfg.torque_limit + 1e-6).double().mean()),
+             "bc": run_bc(d, seed)}
     for key, pen in (("milo", True), ("milo_no_penalty", False)):
-        r[key] = _milo_return(d, cfg, seed, m, pen)
-    r["expert"], r["behaviour"] = d["returns"]["expert"], d["returns"]["behaviour"]
+        if arm in (None, key):
+            r[key] = _milo_return(d, cfg, seed, m, pen)
+    if arm in (None, "milo"):
+        r["expert"], r["behaviour"] = d["returns"]["expert"], d["returns"]["behaviour"]
     return r
 
 
@@ -273,7 +285,7 @@ def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None, worke
            "share_beyond_limit": {"milo": [], "milo_no_penalty": []},
            "expert": [], "behaviour": []}
     rcn, share_beyond, beta_theory = [], [], []
-    for seed, r in zip(cfg.seeds, per_seed(_knr_seed, cfg, workers, "KNR seeds")):
+    for seed, r in zip(cfg.seeds, per_seed(_knr_seed, cfg, workers, "KNR runs", arms=KNR_ARMS)):
         beta_theory.append(r["beta"])
         rcn.append(r["rcn"])
         share_beyond.append(r["share_beyond"])
@@ -370,22 +382,33 @@ def knr_sweeps(cfg: KernelConfig, progress=None) -> dict:
 
 
 # the GP chapter ----------------------------------------------------------------------------
-def _gp_seed(cfg: KernelConfig, seed: int) -> dict:
+GP_ARMS = ("milo_gp", "milo_knr")
+
+
+def _gp_seed(cfg: KernelConfig, seed: int, arm: str | None = None) -> dict:
     """One seed of the GP comparison (full actuator): the exact GP and the misspecified KNR, their
-    one-step errors on the expert pool, BC, and MILO with each model."""
+    one-step errors on the expert pool, BC, and MILO with each model.
+
+    ``arm`` 'milo_gp' (with the errors and BC) or 'milo_knr' runs one half, on the same data and models."""
+    if arm not in (None,) + GP_ARMS:
+        raise ValueError(f"arm must be one of {GP_ARMS} or None, got {arm!r}")
     gcfg = replace(cfg, torque_limit=2.0)
     d = make_data("pendulum_nonknr", gcfg, seed, n_offline=cfg.gp_n_offline)
-    gp = fit_gp(d["env"], d["offline"], gcfg, seed)
+    gp = fit_gp(d["env"], d["offline"], gcfg, seed) if arm in (None, "milo_gp") else None
     knr = fit_knr(d["env"], d["offline"], gcfg, "union")
-    s, a = d["pool"]["s"], d["pool"]["a"]
-    truth = d["env"].mean_next(s, a)
-    r = {"lengthscales": gp.kernel.lengthscales.tolist(),
-         "error_gp": float((gp.predict_mean(s, a) - truth).norm(dim=-1).mean()),
-         "error_knr": float((knr.predict_mean(s, a) - truth).norm(dim=-1).mean()),
-         "bc": run_bc(d, seed)}
+    r = {}
+    if arm in (None, "milo_gp"):
+        s, a = d["pool"]["s"], d["pool"]["a"]
+        truth = d["env"].mean_next(s, a)
+        r = {"lengthscales": gp.kernel.lengthscales.tolist(),
+             "error_gp": float((gp.predict_mean(s, a) - truth).norm(dim=-1).mean()),
+             "error_knr": float((knr.predict_mean(s, a) - truth).norm(dim=-1).mean()),
+             "bc": run_bc(d, seed)}
     for key, model in (("milo_gp", gp), ("milo_knr", knr)):
-        r[key] = _milo_return(d, gcfg, seed, model, True)
-    r["expert"], r["behaviour"] = d["returns"]["expert"], d["returns"]["behaviour"]
+        if arm in (None, key):
+            r[key] = _milo_return(d, gcfg, seed, model, True)
+    if arm in (None, "milo_gp"):
+        r["expert"], r["behaviour"] = d["returns"]["expert"], d["returns"]["behaviour"]
     return r
 
 
@@ -412,7 +435,7 @@ def _gp_compare(cfg: KernelConfig, progress=None, workers: int = 1) -> dict:
     out = {"bc": [], "milo_gp": [], "milo_knr": [], "curves": {"milo_gp": [], "milo_knr": []}, "expert": [],
            "behaviour": [], "model_error": {"gp": [], "knr": []}, "model_return": {"milo_gp": [], "milo_knr": []}}
     kernels = []
-    for seed, r in zip(cfg.seeds, per_seed(_gp_seed, cfg, workers, "GP seeds")):
+    for seed, r in zip(cfg.seeds, per_seed(_gp_seed, cfg, workers, "GP runs", arms=GP_ARMS)):
         kernels.append(r["lengthscales"])
         out["model_error"]["gp"].append(r["error_gp"])
         out["model_error"]["knr"].append(r["error_knr"])

@@ -49,10 +49,28 @@ def map_jobs(fn, jobs, workers: int | None = 1, threads: int = 1, progress: bool
     return out
 
 
-def per_seed(fn, cfg, workers: int | None = 1, desc: str | None = None) -> list:
+def per_seed(fn, cfg, workers: int | None = 1, desc: str | None = None, arms=None) -> list:
     """``[fn(cfg, seed) for seed in cfg.seeds]``.  ``workers`` 1: a loop in this process with its torch
     threads as they are; otherwise :func:`map_jobs` (one torch thread per worker, the numbers of a
-    one-thread serial loop), with a progress bar named ``desc``."""
+    one-thread serial loop), with a progress bar named ``desc``.
+
+    With ``arms``, each seed is one job per arm, ``fn(cfg, seed, arm)``, and a seed's result is the
+    union of its arms' dicts: jobs of half the size keep both cores busy to the end."""
+    jobs = [(cfg, seed) for seed in cfg.seeds] if arms is None else \
+        [(cfg, seed, arm) for seed in cfg.seeds for arm in arms]
     if workers == 1:
-        return [fn(cfg, seed) for seed in cfg.seeds]
-    return map_jobs(fn, [(cfg, seed) for seed in cfg.seeds], workers, progress=desc is not None, desc=desc)
+        out = [fn(*j) for j in jobs]
+    else:
+        out = map_jobs(fn, jobs, workers, progress=desc is not None, desc=desc)
+    if arms is None:
+        return out
+    merged = []
+    for i in range(len(cfg.seeds)):
+        r = {}
+        for part in out[i * len(arms):(i + 1) * len(arms)]:
+            clash = r.keys() & part.keys()
+            if clash:
+                raise ValueError(f"arms of one seed return the same keys {sorted(clash)}")
+            r.update(part)
+        merged.append(r)
+    return merged

@@ -106,22 +106,35 @@ def run_milo(prep: dict, cfg: PendulumMiloConfig, seed: int, use_penalty: bool =
     return (h, pol) if return_policy else h
 
 
-def _seed_runs(cfg: PendulumMiloConfig, seed: int) -> dict:
+ARMS = ("milo", "milo_no_penalty")
+
+
+def _seed_runs(cfg: PendulumMiloConfig, seed: int, arm: str | None = None) -> dict:
     """One seed: BC on the expert pairs and on offline + expert, MILO's true-return curve with and
-    without the penalty, and the expert's and behaviour policy's returns."""
+    without the penalty, and the expert's and behaviour policy's returns.
+
+    ``arm`` 'milo' (with BC and the reference returns) or 'milo_no_penalty' runs one half; both
+    prepare the same data and ensemble, so the halves together equal the whole."""
+    if arm not in (None,) + ARMS:
+        raise ValueError(f"arm must be one of {ARMS} or None, got {arm!r}")
     prep = prepare(cfg, seed)
-    r = {"bc_expert": run_bc(prep, seed, "expert"), "bc_offline_expert": run_bc(prep, seed, "offline_expert")}
+    r = {}
+    if arm in (None, "milo"):
+        r = {"bc_expert": run_bc(prep, seed, "expert"), "bc_offline_expert": run_bc(prep, seed, "offline_expert")}
     for key, pen in (("milo", True), ("milo_no_penalty", False)):
-        r[key] = [h["true_return"] for h in run_milo(prep, cfg, seed, pen)]
-    r["expert"] = evaluate_policy(prep["env"], prep["policies"]["expert"])["mean"]
-    r["behaviour"] = evaluate_policy(prep["env"], prep["policies"]["behaviour_50"], deterministic=False)["mean"]
+        if arm in (None, key):
+            r[key] = [h["true_return"] for h in run_milo(prep, cfg, seed, pen)]
+    if arm in (None, "milo"):
+        r["expert"] = evaluate_policy(prep["env"], prep["policies"]["expert"])["mean"]
+        r["behaviour"] = evaluate_policy(prep["env"], prep["policies"]["behaviour_50"], deterministic=False)["mean"]
     return r
 
 
 def run_all(cfg: PendulumMiloConfig, workers: int = 1) -> dict:
-    """:func:`_seed_runs` for every seed of ``cfg``, in ``workers`` processes (one torch thread each,
-    the same numbers as a one-thread serial loop; 1: a loop in this process), with a progress bar."""
-    runs = per_seed(_seed_runs, cfg, workers, "seeds")
+    """:func:`_seed_runs` for every seed of ``cfg``, in ``workers`` processes (one job per seed and
+    arm, one torch thread each, the same numbers as a one-thread serial loop; 1: a loop in this
+    process), with a progress bar."""
+    runs = per_seed(_seed_runs, cfg, workers, "MILO runs", arms=ARMS)
     keys = ("bc_expert", "bc_offline_expert", "milo", "milo_no_penalty", "expert", "behaviour")
     out = {k: [r[k] for r in runs] for k in keys}
     out["iterations"] = list(range(1, cfg.iterations + 1))

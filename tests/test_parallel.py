@@ -15,8 +15,9 @@ def _tiny_kernel_cfg():
                    n_offline=300, rollouts_per_iter=10, eval_episodes=3, gp_hyper_points=50)
 
 
-@pytest.mark.parametrize("fn", [ke._knr_seed, ke._gp_seed], ids=["knr", "gp"])
-def test_workers_equal_a_one_thread_serial_loop(fn):
+@pytest.mark.parametrize("fn, arms", [(ke._knr_seed, ke.KNR_ARMS), (ke._gp_seed, ke.GP_ARMS)], ids=["knr", "gp"])
+def test_workers_equal_a_one_thread_serial_loop(fn, arms):
+    """Whole seeds in a loop, against one job per seed and arm in two workers (what the chapters run)."""
     cfg = _tiny_kernel_cfg()
     before = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -25,11 +26,24 @@ def test_workers_equal_a_one_thread_serial_loop(fn):
         alone = fn(cfg, 1)                     # no state carried from seed 0 to seed 1
     finally:
         torch.set_num_threads(before)
-    pooled = per_seed(fn, cfg, workers=2)
+    pooled = per_seed(fn, cfg, workers=2, arms=arms)
     # JSON text: the curves hold NaN between evaluations, and NaN != NaN
-    assert json.dumps(pooled) == json.dumps(serial)
+    assert json.dumps(pooled, sort_keys=True) == json.dumps(serial, sort_keys=True)
     assert json.dumps(alone) == json.dumps(serial[1])
     assert serial[0]["bc"] != serial[1]["bc"]   # the seeds differ
+    assert set(fn(cfg, 0, arms[1])) == {arms[1]}   # the second arm runs only its MILO
+    with pytest.raises(ValueError, match="arm"):
+        fn(cfg, 0, "bc")
+
+
+def test_arms_that_return_the_same_key_are_refused():
+    cfg = _tiny_kernel_cfg()
+    with pytest.raises(ValueError, match="same keys"):
+        per_seed(_same_key, cfg, workers=1, arms=("a", "b"))
+
+
+def _same_key(cfg, seed, arm):
+    return {"x": seed}
 
 
 def test_pendulum_run_all_workers_equal_serial():
@@ -39,12 +53,15 @@ def test_pendulum_run_all_workers_equal_serial():
     torch.set_num_threads(1)
     try:
         serial = pe.run_all(cfg, workers=1)
+        whole = pe._seed_runs(cfg, 1)            # both arms in one call, as before the split
     finally:
         torch.set_num_threads(before)
     pooled = pe.run_all(cfg, workers=2)
     assert serial.keys() == pooled.keys()
     for k in serial:
         assert json.dumps(pe_list(serial[k])) == json.dumps(pe_list(pooled[k])), k
+    for k, v in whole.items():
+        assert json.dumps(pe_list(serial[k][1])) == json.dumps(v), k
 
 
 def pe_list(v):

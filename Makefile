@@ -30,12 +30,16 @@ book: install
 	MILO_BOOK_BUILD=1 $(VENV)/bin/jupyter-book build . --all -W -n --keep-going
 	@echo "Book: _build/html/index.html"
 
+# One pytest worker per core (pytest-xdist), each file's tests on one worker: a module's fixtures are
+# built once, and a notebook's cells share their kernel.
+XDIST ?= -n auto --dist loadfile
+
 unit: install
-	$(PY) -m pytest tests -q --durations=10
+	$(PY) -m pytest tests -q $(XDIST) --durations=15
 
 # Every notebook executed in a fresh kernel; --nbval-lax checks that no cell fails.
 notebooks: install
-	$(PY) -m pytest --nbval-lax --nbval-current-env --nbval-cell-timeout=900 -p no:cacheprovider book -q --durations=15
+	$(PY) -m pytest --nbval-lax --nbval-current-env --nbval-cell-timeout=900 -p no:cacheprovider book -q $(XDIST) --durations=15
 
 # Structure check without execution, warnings as errors: a broken cross-reference,
 # missing file or bad toc fails here.

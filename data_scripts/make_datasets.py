@@ -39,7 +39,8 @@ def main(argv=None) -> dict:
     p.add_argument("--no-reuse", action="store_true", help="regenerate files that already exist")
     p.add_argument("--offline-size", type=int, default=None, help="override the preset's offline size")
     p.add_argument("--expert-episodes", type=int, default=None,
-                   help=f"override {mujoco_data.EXPERT_EPISODES} expert trajectories")
+                   help="override the preset's expert trajectories in the pool (" + ", ".join(
+                       f"{k}: {v}" for k, v in mujoco_data.EXPERT_EPISODES.items()) + ")")
     a = p.parse_args(argv)
     torch.set_num_threads(1)  # batch-16 policy forwards: threads only add overhead
     preset = get_preset(a.preset)

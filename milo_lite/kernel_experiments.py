@@ -87,7 +87,9 @@ class KernelConfig:
 def config_for_preset(preset: str | None = None) -> KernelConfig:
     p = get_preset(preset)
     if p == "smoke":
-        return KernelConfig()
+        # sized for about a minute per experiment cell on two cores (AMD EPYC, AVX2); the dataclass
+        # defaults, which the cpu preset builds on, run 40 iterations of 100 rollouts on five seeds
+        return KernelConfig(seeds=[0, 1, 2, 3], iterations=30, rollouts_per_iter=50)
     if p == "cpu":
         return KernelConfig(iterations=80, sweep_seeds=[0, 1, 2, 3, 4], calibration_draws=100,
                             n_e_grid=[25, 100, 400, 1000], behaviour_grid=["random", "behaviour_50"])

@@ -265,7 +265,9 @@ def subsample_pairs(data: dict, n: int, rng: np.random.Generator) -> tuple[np.nd
 # ---- the datasets of a task ------------------------------------------------------------
 
 OFFLINE_SIZE = {"smoke": 10_000, "cpu": 1_000_000, "paper": 1_000_000}
-EXPERT_EPISODES = 100
+# whole expert trajectories in the pool: the paper's 100; smoke keeps a quarter, so that CI makes
+# every task's data in about a minute
+EXPERT_EPISODES = {"smoke": 25, "cpu": 100, "paper": 100}
 MAX_EXPERT_EPISODES = 10_000
 OFFLINE_POLICIES = ("behaviour_50", "behaviour_25", "random")
 # a separate seed stream per file, so no two files share an episode
@@ -299,7 +301,7 @@ def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, off
     # differently: a file made on it is made again here, never reused
     info = cpu_info()
     cpu_path = {k: info.get(k) for k in ("vendor_id", "cpu_family", "model_number", "torch_capability", "env")}
-    n_exp = EXPERT_EPISODES if expert_episodes is None else expert_episodes
+    n_exp = EXPERT_EPISODES[preset] if expert_episodes is None else expert_episodes
     n_off = OFFLINE_SIZE[preset] if offline_size is None else offline_size
     jobs = [("expert_pool", "expert", {"n_episodes": n_exp})]
     jobs += [(f"offline_{p}", p, {"n_transitions": n_off}) for p in OFFLINE_POLICIES]

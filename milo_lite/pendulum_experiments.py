@@ -47,7 +47,9 @@ class PendulumMiloConfig:
 def config_for_preset(preset: str | None = None) -> PendulumMiloConfig:
     p = get_preset(preset)
     if p == "smoke":
-        return PendulumMiloConfig()
+        # sized for about two minutes on two cores (AMD EPYC, AVX2); the cpu and paper presets
+        # build on the dataclass defaults (60 iterations of 100 rollouts)
+        return PendulumMiloConfig(iterations=40, rollouts_per_iter=50)
     if p == "cpu":
         return PendulumMiloConfig(seeds=[0, 1, 2, 3, 4], n_offline=100_000, ensemble_epochs=100, iterations=150,
                                   ensemble_hidden=(256, 256))

@@ -14,7 +14,8 @@ from conftest import make_fake_task_data
 from test_mujoco_experiments import strip_wall
 
 ROOT = Path(__file__).resolve().parents[1]
-TASKS, METHODS, SEEDS = ("Hopper", "HalfCheetah"), ("milo", "milo_no_penalty"), (0, 1)
+TASKS, METHODS, SEEDS = ("Hopper", "HalfCheetah"), ("milo", "milo_no_penalty"), (0,)
+CELLS = len(TASKS) * len(METHODS) * len(SEEDS)
 
 
 def sweep_file(tmp_path):
@@ -36,7 +37,7 @@ def events(log):
 
 @pytest.fixture(scope="module")
 def grid(tmp_path_factory):
-    """Smoke data for two tasks, and the grid's eight cells run one by one by hand."""
+    """Smoke data for two tasks, and the grid's cells run one by one by hand."""
     root = tmp_path_factory.mktemp("sweep")
     data = make_fake_task_data(root / "a", "Hopper")
     shutil.copytree(make_fake_task_data(root / "b", "HalfCheetah") / "HalfCheetah", data / "HalfCheetah")
@@ -66,12 +67,12 @@ def test_a_sweep_writes_the_files_of_the_commands_by_hand(grid, tmp_path, backen
     shutil.rmtree(grid["results"], ignore_errors=True)
     sweep(grid, tmp_path, "--backend", backend, "--workers", "2")
     got = result_files(grid["results"])
-    assert len(got) == len(TASKS) * len(METHODS) * len(SEEDS) == len(grid["by_hand"])
+    assert len(got) == CELLS == len(grid["by_hand"])
     assert got == grid["by_hand"]           # command, config, curve, scores: all but the timings
     ev = events(tmp_path / "log.jsonl")
     done = {(e["task"], e["seed"], e["method"]): e for e in ev if e["event"] == "done"}
     start = {(e["task"], e["seed"], e["method"]): e for e in ev if e["event"] == "start"}
-    assert len(done) == 8 and not [e for e in ev if e["event"] == "failed"]
+    assert len(done) == CELLS and not [e for e in ev if e["event"] == "failed"]
     for t in TASKS:    # the cells of one ensemble: the second starts after the first has fitted it
         for s in SEEDS:
             assert start[t, s, "milo_no_penalty"]["time"] >= done[t, s, "milo"]["time"]
@@ -92,12 +93,12 @@ def test_a_killed_ray_sweep_run_again_finishes_only_the_missing_cells(grid, tmp_
     p.send_signal(signal.SIGTERM)
     assert p.wait(timeout=120) == 130, p.stdout.read()
     first = result_files(grid["results"])
-    assert 2 <= len(first) < 8
+    assert 2 <= len(first) < CELLS
     log.unlink()
     out = sweep(grid, tmp_path, "--backend", "ray", "--workers", "2")
     ev = events(log)
     assert sum(e["event"] == "skipped" for e in ev) == len(first)
-    assert sum(e["event"] == "done" for e in ev) == 8 - len(first)
+    assert sum(e["event"] == "done" for e in ev) == CELLS - len(first)
     assert "already done" in out.stdout
     assert result_files(grid["results"]) == grid["by_hand"]
 

@@ -45,14 +45,19 @@ def add_variant_arguments(q) -> None:
     """The options that make a variant (one experiment's change to the preset): one per field of
     ``mx.Variant``, its help the field's docstring."""
     docs = mx.field_docs(mx.Variant)
+    kinds = {"int | None": int, "int": int, "float | None": float, "float": float, "str": str, "str | None": str}
     for f in fields(mx.Variant):
         flag = f.metadata.get("flag", "--" + f.name.replace("_", "-"))
+        if f.name not in docs:
+            raise TypeError(f"mx.Variant.{f.name} has no docstring below it: it would be an option without help")
         if f.type == "bool":
             q.add_argument(flag, dest=f.name, action="store_true", help=docs[f.name])
+        elif f.type in kinds:
+            q.add_argument(flag, dest=f.name, type=kinds[f.type], default=f.default,
+                           choices=f.metadata.get("choices"), help=docs[f.name])
         else:
-            kind = {"int | None": int, "int": int, "float | None": float, "str": str, "str | None": str}[f.type]
-            q.add_argument(flag, dest=f.name, type=kind, default=f.default, choices=f.metadata.get("choices"),
-                           help=docs[f.name])
+            raise TypeError(f"mx.Variant.{f.name} has type {f.type!r}; an option needs one of "
+                            f"{['bool', *kinds]}")
     q.add_argument("--tag", default=None,
                    help="not a variant but a rerun of one (e.g. on regenerated data): results go to "
                         "<preset>[/<variant>]/<TAG>/")

@@ -11,7 +11,6 @@ relative condition number is finite.
 """
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -22,7 +21,7 @@ from .coverage import calibration_violations, relative_condition_number, second_
 from .io import read_json
 from .gp import GPModel, Kernel, RFFGP, bayes_beta, effective_dimension, fit_hyperparameters, nystrom_eigenvalues
 from .knr import KNRModel
-from .pendulum import TASKS, Pendulum
+from .pendulum import TASKS, Pendulum, uniform_box
 from .pendulum_data import load_policies, make_datasets
 from .pendulum_experiments import run_bc, run_milo
 from .parallel import per_seed
@@ -225,10 +224,7 @@ def model_return(env: Pendulum, model, policy, n: int, seed: int = 12345) -> flo
 
 def evaluation_points(d: dict, n_random: int = 2000, seed: int = 0) -> tuple:
     """(s, a) where calibration is checked: offline, expert pool, and uniform over the box."""
-    g = torch.Generator().manual_seed(seed)
-    u = torch.rand(n_random, 3, generator=g)
-    rs = torch.stack([(2 * u[:, 0] - 1) * math.pi, (2 * u[:, 1] - 1) * 8], -1)
-    ra = (2 * u[:, 2:] - 1) * 2
+    rs, ra = uniform_box(n_random, torch.Generator().manual_seed(seed))
     s = torch.cat([d["offline"]["s"], d["pool"]["s"], rs])
     a = torch.cat([d["offline"]["a"], d["pool"]["a"], ra])
     return s, a

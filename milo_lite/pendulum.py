@@ -50,6 +50,14 @@ def wrap_angle(theta: torch.Tensor) -> torch.Tensor:
     return torch.remainder(theta + math.pi, 2 * math.pi) - math.pi
 
 
+def uniform_box(n: int, generator: torch.Generator, max_torque: float = 2.0, max_speed: float = 8.0) -> tuple:
+    """n (s, a) uniform over theta in [-pi, pi], |theta_dot| <= max_speed, |a| <= max_torque: the box
+    where the calibration checks look beyond the data."""
+    u = torch.rand(n, 3, generator=generator)
+    s = torch.stack([(2 * u[:, 0] - 1) * math.pi, (2 * u[:, 1] - 1) * max_speed], -1)
+    return s, (2 * u[:, 2:] - 1) * max_torque
+
+
 class PendulumFeatures(nn.Module):
     """Policy input (cos theta, sin theta, theta_dot) from the state (theta, theta_dot)."""
 

@@ -14,7 +14,7 @@ from .milo import Milo, MiloConfig
 from .models import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble
 from .npg import NPGConfig, PGConfig, ValueFunction
 from .penalties import max_pairwise_discrepancy
-from .pendulum import Pendulum, PendulumFeatures, cost_input
+from .pendulum import Pendulum, PendulumFeatures, cost_input, uniform_box
 from .pendulum_data import evaluate_policy, load_policies, make_datasets, new_policy
 from .parallel import per_seed
 from .presets import get_preset
@@ -154,13 +154,12 @@ def ensemble_calibration(prep: dict, n_points: int = 2000, seed: int = 0) -> dic
     uniform draws over the box.  Per point: the model's error ||mean_i g_i(s, a) - E[s' | s, a]||_2,
     the disagreement D = max_{i<j} ||g_i - g_j||_2 and ||P_hat - P||_1 for the model's mean.  Per
     region: the share of points whose error exceeds D, the factor c that D needs to cover 95% of
-    the errors (c * D >= error), the Spearman rank correlation of D with the error, medians."""
+    the errors (c * D >= error), the Spearman rank correlation of D with the error, medians; and the
+    points themselves (s, a)."""
     env, ens = prep["env"], prep["ensemble"]
     g = torch.Generator().manual_seed(seed)
     off = torch.randperm(len(prep["offline"]["s"]), generator=g)[:n_points]
-    u = torch.rand(n_points, 3, generator=g)
-    box_s = torch.stack([(2 * u[:, 0] - 1) * np.pi, (2 * u[:, 1] - 1) * 8], -1)
-    box_a = (2 * u[:, 2:] - 1) * env.cfg.max_torque
+    box_s, box_a = uniform_box(n_points, g, env.cfg.max_torque)
     points = {REGIONS[0]: (prep["offline"]["s"][off], prep["offline"]["a"][off]),
               REGIONS[1]: (prep["expert"]["s"], prep["expert"]["a"]),
               REGIONS[2]: (box_s, box_a)}
@@ -176,7 +175,7 @@ def ensemble_calibration(prep: dict, n_points: int = 2000, seed: int = 0) -> dic
                      "c95": float(torch.quantile(ratio, 0.95)), "spearman": float(spearmanr(d, err)[0]),
                      "median_error": float(err.median()), "median_disagreement": float(d.median()),
                      "median_l1": float(gaussian_l1(mean, true, env.cfg.noise_std).median()),
-                     "error": err.numpy(), "disagreement": d.numpy()}
+                     "error": err.numpy(), "disagreement": d.numpy(), "s": s.numpy(), "a": a.numpy()}
     return out
 
 

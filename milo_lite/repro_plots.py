@@ -62,6 +62,31 @@ def relative_return(data_dir, task: str, level: str) -> float:
     return p[level]["return_mean"] / p["expert"]["return_mean"]
 
 
+CORE_TASKS = ("Hopper", "Walker2d", "HalfCheetah")
+
+
+class Committed:
+    """The committed results of a preset as the results chapters read them (``root``: the repository)."""
+
+    def __init__(self, root, preset: str = "cpu"):
+        self.root, self.preset = Path(root), preset
+        self.results = self.root / "results"
+        self.by_task = load_all(self.results, preset)
+        """{task: {method: [results by seed]}} of the main runs."""
+
+    def rel_return(self, task: str, level: str) -> float:
+        """A data policy's return over the expert's (data/<task>/policies.json)."""
+        return relative_return(self.root / "data", task, level)
+
+    def variant(self, task: str, name: str) -> dict:
+        """{method: [results by seed]} of one folder results/<task>/<preset>/<name>/, {} if none."""
+        return load_variant(self.results, task, name, self.preset)
+
+    def by_seed(self, task: str, name: str) -> dict:
+        """{method: {seed: result}} of one folder ('' is the main runs)."""
+        return load_variant(self.results, task, name, self.preset, by_seed=True)
+
+
 def same_seeds(runs: list, ref: list) -> list:
     """The runs whose seed is among ref's: a variant run on fewer seeds is compared on those seeds."""
     keep = {r["seed"] for r in ref}

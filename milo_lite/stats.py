@@ -24,6 +24,11 @@ def standard_error(x) -> float:
     return float(x.std(ddof=1) / np.sqrt(x.size)) if x.size > 1 else 0.0
 
 
+def mean_se(x) -> tuple[float, float]:
+    """(mean, standard error) of ``x``."""
+    return float(np.mean(np.asarray(x, dtype=float))), standard_error(x)
+
+
 def mean_std(x, values: bool = False) -> dict:
     """{"mean", "std" (sample; 0.0 for one value), "n"} of ``x``, and the ``values`` themselves if asked."""
     x = np.asarray(x, dtype=float)

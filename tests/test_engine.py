@@ -601,7 +601,7 @@ def test_a_known_cost_takes_the_discriminators_place_and_the_loop_minimises_it()
     seen = []
 
     def constant(s, a, s2):
-        seen.append((a, s2))
+        seen.append((s, a, s2))
         return torch.full(a.shape[:-1], 0.25)
     s, a, s2 = toy_transitions(300)
     ens = DynamicsEnsemble(3, 1, 2, hidden=(16,), member_seeds=[1, 2])
@@ -614,8 +614,10 @@ def test_a_known_cost_takes_the_discriminators_place_and_the_loop_minimises_it()
         return Milo(ens, {"s": s, "a": a}, {"s": s[:40], "a": a[:40]}, GaussianPolicy(3, 1, generator=torch.Generator().manual_seed(0)),
                     ValueFunction(3, hidden=(16,)), cfg, known_cost_fn=cost_fn)
     row = loop(constant, lambda_penalty=0.3, action_clip=0.5).step()
-    (a_seen, s2_seen), = seen
+    (s_seen, a_seen, s2_seen), = seen
     assert float(a_seen.abs().max()) <= 0.5                                   # the clipped action
+    # the next state is the rollout's: the state of the following step (no termination here), moved
+    assert torch.equal(s2_seen[:, :-1], s_seen[:, 1:]) and not torch.equal(s2_seen, s_seen)
     assert row["mean_cost"] == pytest.approx(0.7 * 0.25 + 0.3 * row["mean_penalty"], rel=1e-5)
     # the loop minimises a known quadratic cost of the action: the policy's mean action shrinks
     quad = lambda s_, a_, s2_: ((a_ - 0.8) ** 2).sum(-1)
@@ -650,6 +652,23 @@ def test_milo_takes_a_penalty_object_and_defaults_to_the_models_own():
     assert json_rows(default) == json_rows(explicit)
     const = loop(penalty=lambda s_, a_: torch.full((len(s_),), 0.25)).run()
     assert all(r["mean_penalty"] == pytest.approx(0.25) for r in const)
+    # a state-dependent b is evaluated on the rollout's own states, and the cost charges lambda * b
+    seen_b, seen_c = [], []
+
+    def pen(s_, a_):
+        seen_b.append(s_.clone())
+        return s_[:, 0] ** 2
+
+    def zero_cost(s_, a_, s2_):
+        seen_c.append(s_.clone())
+        return torch.zeros(s_.shape[:-1])
+    m = loop(penalty=pen, known_cost_fn=zero_cost)
+    row = m.step()
+    states = torch.stack(seen_b, 1)                      # (B, T, d): one call per step
+    assert torch.equal(states, seen_c[0])
+    b = (states[..., 0] ** 2).mean()
+    assert row["mean_penalty"] == pytest.approx(float(b), rel=1e-5)
+    assert row["mean_cost"] == pytest.approx(m.cfg.lambda_penalty * float(b), rel=1e-5)
     with pytest.raises(TypeError, match="penalty"):
         loop(penalty=0.25)
 

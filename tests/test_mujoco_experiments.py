@@ -422,3 +422,27 @@ def test_every_committed_run_file_sits_in_the_folder_its_command_names():
         a = reproduce.build_parser().parse_args(argv[2:])
         _, variant = reproduce.variant_of(a, a.task, "cpu")
         assert reproduce.result_folder(a, a.task, "cpu", variant).resolve() == f.parent.resolve(), f
+
+
+def test_a_variant_field_without_help_or_with_an_unknown_type_is_refused(monkeypatch):
+    """reproduce.py builds one option per mx.Variant field; a field it cannot turn into one is named."""
+    import argparse
+    import importlib.util
+    from dataclasses import dataclass
+    spec = importlib.util.spec_from_file_location("reproduce", ROOT / "data_scripts" / "reproduce.py")
+    reproduce = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(reproduce)
+
+    @dataclass(frozen=True, kw_only=True)
+    class NoHelp:
+        depth: int = 1
+
+    @dataclass(frozen=True, kw_only=True)
+    class OddType:
+        widths: "tuple | None" = None
+        """Hidden widths."""
+
+    for cls, match in ((NoHelp, "depth has no docstring"), (OddType, "widths has type 'tuple | None'")):
+        monkeypatch.setattr(reproduce.mx, "Variant", cls)
+        with pytest.raises(TypeError, match=match):
+            reproduce.add_variant_arguments(argparse.ArgumentParser())

@@ -50,8 +50,11 @@ def grid(tmp_path_factory):
                                 "--results", str(results), "--data-dir", str(data)], cwd=ROOT, check=True,
                                capture_output=True)
     by_hand = result_files(results)
+    # the fit records of the ensembles the runs cached, per task
+    cache = {t: [json.loads(f.read_text())["key"] for f in sorted((results / t / "scratch" / "smoke" / "ensembles")
+                                                                   .glob("*.fit.json"))] for t in TASKS}
     shutil.rmtree(results)     # the sweeps start from nothing: no result, checkpoint or cached ensemble
-    return {"root": root, "data": data, "results": results, "by_hand": by_hand}
+    return {"root": root, "data": data, "results": results, "by_hand": by_hand, "cache": cache}
 
 
 def sweep(grid, tmp_path, *extra, check=True):
@@ -140,3 +143,24 @@ def test_cells_share_an_ensemble_key_exactly_when_prepare_shares_the_fit(fake_ho
         planned = json.loads(key("--method", "milo", *extra)[-1])
         fields["fit"].pop("master_weights", None), planned["fit"].pop("master_weights", None)
         assert {k: v for k, v in fields.items() if k not in ("n", "data_sha256")} == planned
+
+
+def test_the_planned_ensemble_key_names_the_fit_the_runs_shared(grid):
+    """The sweep orders cells by plan_run's ensemble key: it must name the one fit that the runs of a
+    seed wrote to the cache and shared (its record, less the data's size and digests)."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("reproduce", ROOT / "data_scripts" / "reproduce.py")
+    reproduce = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(reproduce)
+    for t in TASKS:
+        assert len(grid["cache"][t]) == len(SEEDS), t        # milo and milo_no_penalty of a seed: one fit
+        for s in SEEDS:
+            keys = [reproduce.plan_run(["--task", t, "--seed", str(s), "--preset", "smoke", "--method", m,
+                                        "--data-dir", str(grid["data"])])["ensemble_key"] for m in METHODS]
+            assert keys[0] == keys[1]
+            planned = json.loads(keys[0][-1])
+            written = [{k: v for k, v in e.items() if k not in ("n", "data_sha256")} for e in grid["cache"][t]]
+            for w in written:
+                w["fit"].pop("master_weights", None)
+            planned["fit"].pop("master_weights", None)
+            assert written.count(planned) == 1, (t, s)

@@ -18,7 +18,8 @@ from .baselines import behaviour_cloning
 from .mdp import TabularMDP, average_occupancy, concentrability, evaluate
 from .milo import empirical_distribution
 from .model import EmpiricalModel, penalty
-from .random_mdps import MapConfig, Variant, _mean_se, draw, halt_mdp, milo_policy, plan
+from ..stats import mean_se
+from .random_mdps import MapConfig, Variant, draw, halt_mdp, milo_policy, plan
 
 
 def rl_bound(d_star: np.ndarray, sigma: np.ndarray, H: int) -> float:
@@ -72,7 +73,7 @@ def cell(cfg: MapConfig, variants=RL_VARIANTS, **knobs) -> dict:
     per.update({k: np.array([r[k] for r in runs]) for k in ("milo", "bc", "behaviour")})
     out = {"knobs": knobs, "methods": {}}
     for k, x in per.items():
-        mean, se = _mean_se(x)
+        mean, se = mean_se(x)
         out["methods"][k] = {"mean": mean, "se": se, "per_mdp": x.tolist()}
     out["penalty_gain"] = {}
     for v in variants:
@@ -80,7 +81,7 @@ def cell(cfg: MapConfig, variants=RL_VARIANTS, **knobs) -> dict:
             twin = Variant(v.missing, 0.0)
             if twin in variants:
                 d = per[f"rl, {twin.name}"] - per[f"rl, {v.name}"]        # > 0: the penalty helps
-                mean, se = _mean_se(d)
+                mean, se = mean_se(d)
                 out["penalty_gain"][v.missing] = {"mean": mean, "se": se, "better": int((d > 1e-9).sum()),
                                                   "worse": int((d < -1e-9).sum())}
     bound = np.array([r["bound"] for r in runs])

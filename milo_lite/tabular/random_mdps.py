@@ -32,7 +32,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from ..presets import get_preset
-from ..stats import standard_error
+from ..stats import mean_se
 from .baselines import behaviour_cloning
 from .bounds import log_card_indicator_class, theorem1_bound
 from .mdp import TabularMDP, average_occupancy, concentrability, evaluate, sample_expert_data, sample_offline_counts
@@ -243,10 +243,6 @@ def one_mdp(cfg: MapConfig, seed: int, variants=VARIANTS) -> dict:
             "C_pie": concentrability(d_pie, rho)}
 
 
-def _mean_se(x) -> tuple:
-    return float(np.mean(np.asarray(x, float))), standard_error(x)
-
-
 def cell(cfg: MapConfig, variants=VARIANTS, **knobs) -> dict:
     """One cell of the map: ``cfg`` with ``knobs`` changed, over cfg.n_mdps MDPs (seeds 0, 1, ...).
     Per variant: MILO's mean suboptimality, and the paired difference MILO - BC with its standard
@@ -255,11 +251,11 @@ def cell(cfg: MapConfig, variants=VARIANTS, **knobs) -> dict:
     c = replace(cfg, **knobs)
     runs = [one_mdp(c, seed, variants) for seed in range(c.n_mdps)]
     bc = np.array([r["bc"] for r in runs])
-    out = {"knobs": knobs, "bc": dict(zip(("mean", "se"), _mean_se(bc))), "variants": {}}
+    out = {"knobs": knobs, "bc": dict(zip(("mean", "se"), mean_se(bc))), "variants": {}}
     for v in variants:
         m = np.array([r["milo"][v.name] for r in runs])
-        mean, se = _mean_se(m)
-        dm, dse = _mean_se(m - bc)
+        mean, se = mean_se(m)
+        dm, dse = mean_se(m - bc)
         out["variants"][v.name] = {"mean": mean, "se": se, "diff_mean": dm, "diff_se": dse,
                                    "milo_better": int((m < bc - 1e-9).sum()), "per_mdp": m.tolist(),
                                    "model_mass_lost": float(np.mean([r["model_mass_lost"][v.name] for r in runs]))}

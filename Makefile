@@ -30,8 +30,9 @@ book: install
 	MILO_BOOK_BUILD=1 $(VENV)/bin/jupyter-book build . --all -W -n --keep-going
 	@echo "Book: _build/html/index.html"
 
-# One pytest worker per core (pytest-xdist), each file's tests on one worker: a module's fixtures are
-# built once, and a notebook's cells share their kernel.
+# Unit tests: one pytest worker per core (pytest-xdist), each file's tests on one worker, so that a
+# module's fixtures are built once.  The notebooks run one at a time: their long cells already use
+# every core, and two at once took longer than both in turn (measured: 836 s against about 700 s).
 XDIST ?= -n auto --dist loadfile
 
 unit: install
@@ -39,7 +40,7 @@ unit: install
 
 # Every notebook executed in a fresh kernel; --nbval-lax checks that no cell fails.
 notebooks: install
-	$(PY) -m pytest --nbval-lax --nbval-current-env --nbval-cell-timeout=900 -p no:cacheprovider book -q $(XDIST) --durations=15
+	$(PY) -m pytest --nbval-lax --nbval-current-env --nbval-cell-timeout=900 -p no:cacheprovider book -q --durations=15
 
 # Structure check without execution, warnings as errors: a broken cross-reference,
 # missing file or bad toc fails here.

@@ -1,7 +1,17 @@
+import os
+
 import numpy as np
 import pytest
+import torch
 
+from milo_lite.parallel import available_cores
 from milo_lite.tabular import TabularMDP
+
+
+# under pytest-xdist each worker gets its share of the cores: torch's default (every core in every
+# worker) oversubscribes them and made a 65 s test take 210 s
+if os.environ.get("PYTEST_XDIST_WORKER_COUNT"):
+    torch.set_num_threads(max(1, available_cores() // int(os.environ["PYTEST_XDIST_WORKER_COUNT"])))
 
 
 def random_mdp(rng, S=3, A=2, H=3, sparse=False) -> TabularMDP:

@@ -249,7 +249,6 @@ def test_trpo_step_respects_the_kl_bound():
 def test_npg_on_true_pendulum_is_within_10_percent_of_cem_planner():
     from milo_lite.npg import policy_update
     from planners import cem_mpc_returns   # the reference planner lives with the tests
-    torch.set_num_threads(2)
     g = torch.Generator().manual_seed(0)
     env = Pendulum()
     pol = GaussianPolicy(2, 1, log_std_init=0.0, generator=g, features=PendulumFeatures())

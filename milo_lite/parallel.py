@@ -49,15 +49,20 @@ def map_jobs(fn, jobs, workers: int | None = 1, threads: int = 1, progress: bool
     return out
 
 
-def per_seed(fn, cfg, workers: int | None = 1, desc: str | None = None, arms=None) -> list:
+def per_seed(fn, cfg, workers: int | None = 1, desc: str | None = None, arms=None, shared=None) -> list:
     """``[fn(cfg, seed) for seed in cfg.seeds]``.  ``workers`` 1: a loop in this process with its torch
     threads as they are; otherwise :func:`map_jobs` (one torch thread per worker, the numbers of a
     one-thread serial loop), with a progress bar named ``desc``.
 
     With ``arms``, each seed is one job per arm, ``fn(cfg, seed, arm)``, and a seed's result is the
-    union of its arms' dicts: jobs of half the size keep both cores busy to the end."""
-    jobs = [(cfg, seed) for seed in cfg.seeds] if arms is None else \
-        [(cfg, seed, arm) for seed in cfg.seeds for arm in arms]
+    union of its arms' dicts: jobs of half the size keep both cores busy to the end.  ``shared``, one
+    value per seed (what its arms would each compute, such as the fitted model), is passed to every
+    job of that seed as one more argument."""
+    if shared is not None and len(shared) != len(cfg.seeds):
+        raise ValueError(f"shared holds {len(shared)} values for {len(cfg.seeds)} seeds")
+    extra = [() if shared is None else (shared[i],) for i in range(len(cfg.seeds))]
+    jobs = [(cfg, seed, *extra[i]) for i, seed in enumerate(cfg.seeds)] if arms is None else \
+        [(cfg, seed, arm, *extra[i]) for i, seed in enumerate(cfg.seeds) for arm in arms]
     if workers == 1:
         out = [fn(*j) for j in jobs]
     else:

@@ -111,15 +111,21 @@ def run_milo(prep: dict, cfg: PendulumMiloConfig, seed: int, use_penalty: bool =
 ARMS = ("milo", "milo_no_penalty")
 
 
-def _seed_runs(cfg: PendulumMiloConfig, seed: int, arm: str | None = None) -> dict:
+def prepare_all(cfg: PendulumMiloConfig, workers: int | None = 1) -> list:
+    """:func:`prepare` for every seed of ``cfg`` (in ``workers`` processes, one torch thread each)."""
+    return per_seed(prepare, cfg, workers, "data and ensembles")
+
+
+def _seed_runs(cfg: PendulumMiloConfig, seed: int, arm: str | None = None, prep: dict | None = None) -> dict:
     """One seed: BC on the expert pairs and on offline + expert, MILO's true-return curve with and
     without the penalty, and the expert's and behaviour policy's returns.
 
     ``arm`` 'milo' (with BC and the reference returns) or 'milo_no_penalty' runs one half; both
-    prepare the same data and ensemble, so the halves together equal the whole."""
+    prepare the same data and ensemble, so the halves together equal the whole.  ``prep``: this
+    seed's :func:`prepare`, made once for both halves (None: made here)."""
     if arm not in (None,) + ARMS:
         raise ValueError(f"arm must be one of {ARMS} or None, got {arm!r}")
-    prep = prepare(cfg, seed)
+    prep = prepare(cfg, seed) if prep is None else prep
     r = {}
     if arm in (None, "milo"):
         r = {"bc_expert": run_bc(prep, seed, "expert"), "bc_offline_expert": run_bc(prep, seed, "offline_expert")}
@@ -132,11 +138,11 @@ def _seed_runs(cfg: PendulumMiloConfig, seed: int, arm: str | None = None) -> di
     return r
 
 
-def run_all(cfg: PendulumMiloConfig, workers: int = 1) -> dict:
+def run_all(cfg: PendulumMiloConfig, workers: int = 1, preps: list | None = None) -> dict:
     """:func:`_seed_runs` for every seed of ``cfg``, in ``workers`` processes (one job per seed and
     arm, one torch thread each, the same numbers as a one-thread serial loop; 1: a loop in this
-    process), with a progress bar."""
-    runs = per_seed(_seed_runs, cfg, workers, "MILO runs", arms=ARMS)
+    process), with a progress bar; ``preps`` (:func:`prepare_all`) saves each job its own fit."""
+    runs = per_seed(_seed_runs, cfg, workers, "MILO runs", arms=ARMS, shared=preps)
     keys = ("bc_expert", "bc_offline_expert", "milo", "milo_no_penalty", "expert", "behaviour")
     out = {k: [r[k] for r in runs] for k in keys}
     out["iterations"] = list(range(1, cfg.iterations + 1))
@@ -184,6 +190,9 @@ def calibration_seed(cfg: PendulumMiloConfig, seed: int) -> dict:
     return ensemble_calibration(prepare(cfg, seed), seed=seed)
 
 
-def calibration_all(cfg: PendulumMiloConfig, workers: int | None = 1) -> list:
-    """:func:`calibration_seed` for every seed of ``cfg`` (in ``workers`` processes)."""
+def calibration_all(cfg: PendulumMiloConfig, workers: int | None = 1, preps: list | None = None) -> list:
+    """:func:`calibration_seed` for every seed of ``cfg`` (in ``workers`` processes), or of the
+    seeds' ``preps`` (:func:`prepare_all`) here."""
+    if preps is not None:
+        return [ensemble_calibration(p, seed=seed) for seed, p in zip(cfg.seeds, preps, strict=True)]
     return per_seed(calibration_seed, cfg, workers, "calibration seeds")

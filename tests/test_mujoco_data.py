@@ -241,7 +241,7 @@ def test_torch_reward_and_termination_on_every_policy_level(task):
     """The vectorised reward/termination equal the simulator's on real data of each policy."""
     for k, name in enumerate(("expert", "behaviour_50", "behaviour_25", "random")):
         pol = load_policy(task, name, ROOT / "data")
-        d = md.collect(task, pol, seed=100 + k, n_transitions=600)
+        d = md.collect(task, pol, seed=100 + k, n_transitions=600, n_envs=2)   # 16 would step 16 whole episodes
         s, a, s2 = (torch.as_tensor(d[f], dtype=torch.float64) for f in ("s", "a", "s_next"))
         r = envs.reward_fn(task)(s, a, s2)
         torch.testing.assert_close(r, torch.as_tensor(d["r"], dtype=torch.float64), rtol=1e-5, atol=2e-3)

@@ -62,6 +62,16 @@ def test_pendulum_run_all_workers_equal_serial():
         assert json.dumps(pe_list(serial[k])) == json.dumps(pe_list(pooled[k])), k
     for k, v in whole.items():
         assert json.dumps(pe_list(serial[k][1])) == json.dumps(v), k
+    # each seed's data and ensemble made once (in two workers) and handed to both arms: the same runs
+    preps = pe.prepare_all(cfg, workers=2)
+    shared = pe.run_all(cfg, workers=2, preps=preps)
+    for k in serial:
+        assert json.dumps(pe_list(serial[k])) == json.dumps(pe_list(shared[k])), k
+    cal = pe.calibration_all(cfg, preps=preps)
+    assert json.dumps(cal, default=lambda x: x.tolist()) == json.dumps(pe.calibration_all(cfg, workers=2),
+                                                                       default=lambda x: x.tolist())
+    with pytest.raises(ValueError, match="2 seeds"):
+        pe.run_all(cfg, workers=1, preps=preps[:1])
 
 
 def pe_list(v):

@@ -63,12 +63,11 @@ def sweep(grid, tmp_path, *extra, check=True):
     return subprocess.run(cmd, cwd=ROOT, check=check, capture_output=True, text=True)
 
 
-@pytest.mark.parametrize("backend", ["local", "ray"])
-def test_a_sweep_writes_the_files_of_the_commands_by_hand(grid, tmp_path, backend):
-    if backend == "ray":
-        pytest.importorskip("ray")
+def test_a_sweep_writes_the_files_of_the_commands_by_hand(grid, tmp_path):
+    """The local backend; Ray's files are checked by the killed sweep below (the order of a seed's
+    cells is kept by run_sweep, whatever the backend)."""
     shutil.rmtree(grid["results"], ignore_errors=True)
-    sweep(grid, tmp_path, "--backend", backend, "--workers", "2")
+    sweep(grid, tmp_path, "--backend", "local", "--workers", "2")
     got = result_files(grid["results"])
     assert len(got) == CELLS == len(grid["by_hand"])
     assert got == grid["by_hand"]           # command, config, curve, scores: all but the timings

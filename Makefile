@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 export MILO_PRESET ?= smoke
 export PYDEVD_DISABLE_FILE_VALIDATION = 1
 
-.PHONY: install book test test-avx2 unit notebooks book-check render-check tabular-results kernel-results datasets clean
+.PHONY: install book test test-avx2 unit notebooks book-check render-check tabular-results kernel-results offline-rl-results datasets clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -84,6 +84,10 @@ tabular-results: install
 # The committed kernel-chapter results (about an hour on 2 cores): make kernel-results MILO_PRESET=cpu
 kernel-results: install
 	$(PY) data_scripts/kernel_experiments.py --preset $(MILO_PRESET) --out results/kernel/$(MILO_PRESET).json
+
+# The offline-RL chapter's pendulum runs (about 20 min on 2 cores): make offline-rl-results MILO_PRESET=cpu
+offline-rl-results: install
+	$(PY) data_scripts/pendulum_offline_rl.py --preset $(MILO_PRESET) --out results/offline_rl/pendulum_$(MILO_PRESET).json
 
 # The MuJoCo expert pools and offline datasets of every task, from the committed policies:
 # make datasets MILO_PRESET=cpu   (1M transitions per dataset; smoke: 10 000)

@@ -11,6 +11,7 @@ relative condition number is finite.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -503,6 +504,67 @@ def gp_information(task: str, cfg: KernelConfig) -> dict:
                             "std_error_relative": float(((v1.sqrt() - v2.sqrt()).abs() / v1.sqrt()).mean()),
                             "information_gain_exact": ex.information_gain(),
                             "information_gain_rff": rf.information_gain()}}
+
+
+# offline RL on the pendulum (chapter "Offline RL") --------------------------------------------------
+#: the reward's size at |theta| = pi, |theta_dot| = 8, |u| = 2: the cost -r / R_REF lies in [0, 1] on
+#: the box the calibration checks use (and is clipped at 1 beyond it)
+R_REF = math.pi ** 2 + 0.1 * 8 ** 2 + 0.001 * 2 ** 2
+RL_ARMS = ("rl_gp", "rl_gp_no_penalty", "rl_knr", "rl_knr_no_penalty")
+
+
+def pendulum_cost(env: Pendulum):
+    """The known cost of offline RL on the pendulum, c(s, a, s') = min(-r(s, a) / R_REF, 1)."""
+    return lambda s, a, s_next: (-env.reward(s, a) / R_REF).clamp(max=1.0)
+
+
+def _rl_seed(cfg: KernelConfig, seed: int, arm: str) -> dict:
+    """One seed and arm of offline RL on the non-KNR pendulum (the GP chapter's data, models and
+    loop): the known cost with or without the penalty, in the exact GP or the misspecified KNR.
+    Its final policy's true return, its return inside the model, and the mean penalty of its
+    rollouts (of the arm's own model, also where the cost does not charge it)."""
+    if arm not in RL_ARMS:
+        raise ValueError(f"arm must be one of {RL_ARMS}, got {arm!r}")
+    gcfg = replace(cfg, torque_limit=2.0)
+    d = make_data("pendulum_nonknr", gcfg, seed, n_offline=cfg.gp_n_offline)
+    model = fit_gp(d["env"], d["offline"], gcfg, seed) if "gp" in arm else fit_knr(d["env"], d["offline"], gcfg, "union")
+    h, pol = run_milo(d, gcfg, seed, not arm.endswith("no_penalty"), model=model, return_policy=True,
+                      known_cost_fn=pendulum_cost(d["env"]))
+    r = {"final": h[-1]["true_return"], "curve": [x["true_return"] for x in h],
+         "mean_penalty": float(np.mean([x["mean_penalty"] for x in h])),
+         "model_return": model_return(d["env"], model, pol, cfg.eval_episodes)}
+    out = {arm: r}
+    if arm == RL_ARMS[0]:
+        out["behaviour"] = d["returns"]["behaviour"]
+        out["expert"] = d["returns"]["expert"]
+    return out
+
+
+def offline_rl_runs(cfg: KernelConfig, seeds, workers: int | None = 1) -> list:
+    """:func:`_rl_seed`'s arms for each of ``seeds``, one job per seed and arm (in ``workers``
+    processes), merged per seed."""
+    return per_seed(_rl_seed, replace(cfg, seeds=list(seeds)), workers, "offline RL runs", arms=RL_ARMS)
+
+
+def offline_rl_summary(cfg: KernelConfig, runs: list) -> dict:
+    """Mean and sample std over seeds of every arm's final true return, model return and penalty."""
+    res = {k: mean_std([r[k] for r in runs]) for k in ("behaviour", "expert")}
+    for arm in RL_ARMS:
+        res[arm] = mean_std([r[arm]["final"] for r in runs])
+        res[arm]["model_return"] = mean_std([r[arm]["model_return"] for r in runs])
+        res[arm]["mean_penalty"] = mean_std([r[arm]["mean_penalty"] for r in runs])
+        res[arm]["curves"] = [r[arm]["curve"] for r in runs]
+    res["eval_iterations"] = [i for i in range(1, cfg.iterations + 1) if i % cfg.eval_every == 0 or i == cfg.iterations]
+    res["cost"] = f"min(-r(s, a) / {R_REF:.4f}, 1), r the pendulum's reward"
+    res["score"] = "true return of the last iterate (higher is better)"
+    return res
+
+
+def offline_rl_experiments(cfg: KernelConfig, workers: int | None = 1) -> dict:
+    """Offline RL with and without the penalty, in the GP and in the misspecified KNR, over cfg.seeds:
+    the continuous counterpart of the tabular offline-RL chapter, on the data, seeds and loop of the
+    GP chapter's MILO comparison."""
+    return offline_rl_summary(cfg, offline_rl_runs(cfg, cfg.seeds, workers))
 
 
 def run_all(cfg: KernelConfig, progress=None) -> dict:

@@ -106,3 +106,20 @@ def sweep_panel(ax, sweep: dict, xlabel: str, methods=("milo", "milo_no_penalty"
         ax.set_xscale("log")
     ax.set_xlabel(xlabel)
     ax.set_ylabel("true return")
+
+
+def seeds_panel(ax, rows, expert: float | None = None, behaviour: float | None = None,
+                xlabel: str = "true return of the last iterate") -> None:
+    """One row per method: each seed's value as a dot and their mean as a bar; ``rows`` holds
+    (label, values, colour); the expert's and the behaviour policy's returns as vertical lines."""
+    for i, (name, values, col) in enumerate(rows):
+        v = np.asarray(values, float)
+        ax.scatter(v, np.full(len(v), i), s=14, color=col, alpha=0.8, zorder=3)
+        ax.plot([v.mean()] * 2, [i - 0.3, i + 0.3], color=col, lw=2.5)
+    for x, name, ls in ((expert, "expert", "-"), (behaviour, "behaviour", ":")):
+        if x is not None:
+            ax.axvline(x, color="black", ls=ls, lw=1, label=name)
+    ax.set_yticks(range(len(rows)), [r[0] for r in rows])
+    ax.invert_yaxis()
+    ax.set_xlabel(xlabel)
+    ax.legend(loc="lower left", fontsize=7)

@@ -85,8 +85,10 @@ def run_bc(prep: dict, seed: int, data: str = "expert", epochs: int = 300) -> fl
 
 
 def run_milo(prep: dict, cfg: PendulumMiloConfig, seed: int, use_penalty: bool = True, out_dir=None,
-             model=None, return_policy: bool = False):
-    """MILO on ``prep``'s data with ``model`` (default: its ensemble; a KNR or GP model works alike).
+             model=None, return_policy: bool = False, known_cost_fn=None):
+    """MILO on ``prep``'s data with ``model`` (default: its ensemble; a KNR or GP model works alike);
+    with ``known_cost_fn`` offline RL in the same loop (that cost in place of the discriminator's, and
+    no expert data: no BC term, no rollouts started from expert states).
 
     Returns the history (and the final policy with ``return_policy``)."""
     env = prep["env"]
@@ -98,12 +100,14 @@ def run_milo(prep: dict, cfg: PendulumMiloConfig, seed: int, use_penalty: bool =
             return {"true_return": float("nan")}
         return {"true_return": evaluate_policy(env, policy, n=cfg.eval_episodes)["mean"]}
 
+    # offline RL learns from the offline data alone: no BC term on expert pairs, no starts from them
+    rl = {"expert_start_fraction": 0.0} if known_cost_fn is not None else {}
     mcfg = MiloConfig(iterations=cfg.iterations, rollouts_per_iter=cfg.rollouts_per_iter, horizon=env.horizon,
                       lambda_penalty=cfg.lambda_penalty, use_penalty=use_penalty, seed=seed, progress=False,
-                      npg=NPGConfig(max_kl=0.02, bc_coef=0.1),
+                      npg=NPGConfig(max_kl=0.02, bc_coef=0.0 if rl else 0.1), **rl,
                       pg=PGConfig(gamma=0.99, gae_lambda=0.95, value_epochs=5, value_lr=1e-3, value_batch=256))
     m = Milo(prep["ensemble"] if model is None else model, prep["offline"], prep["expert"], pol, val, mcfg, eval_fn=evaluate, out_dir=out_dir,
-             cost_input_fn=cost_input)
+             cost_input_fn=cost_input, known_cost_fn=known_cost_fn)
     h = m.run()
     return (h, pol) if return_policy else h
 

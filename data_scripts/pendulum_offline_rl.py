@@ -1,0 +1,83 @@
+"""Offline RL on the non-KNR pendulum with and without the penalty, in the exact GP and in the
+misspecified KNR (chapter "Offline RL", the continuous case), and one JSON result file.
+
+    python data_scripts/pendulum_offline_rl.py --preset cpu --out results/offline_rl/pendulum_cpu.json
+
+The data, seeds, models and loop are the GP chapter's (``kernel_experiments``), so MILO's and BC's
+numbers of the same preset (results/kernel/<preset>.json, section gp) sit beside these.  Each
+finished seed is saved to ``OUT.partial.json``; a rerun with the same arguments continues after it.
+Progress lines go to ``OUT.log.jsonl``.  The file records the command, preset, seeds, configuration,
+CPU, library versions and wall time.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+
+from milo_lite import kernel_experiments as ke
+from milo_lite import seed_everything
+from milo_lite.io import read_json, write_json_atomic
+from milo_lite.presets import PRESETS, get_preset
+from milo_lite.utils import command_line, cpu_info, versions
+
+
+def run(preset: str, out: Path, workers: int | None = None, progress: bool = True) -> dict:
+    cfg = ke.config_for_preset(preset)
+    seed_everything(0)      # library calls take explicit generators; this pins anything global
+    torch.set_num_threads(1)    # as each worker: the numbers do not depend on --workers
+    partial = out.with_name(out.name + ".partial.json")
+    log = out.with_name(out.name + ".log.jsonl")
+    config = json.loads(json.dumps(asdict(cfg)))
+    state = read_json(partial, "partial result", "delete it to start over") if partial.exists() else {}
+    if state and (state.get("preset") != preset or state.get("config") != config):
+        raise SystemExit(f"{partial} belongs to another preset or configuration: delete it to start over")
+    state.setdefault("preset", preset)
+    state.setdefault("config", config)
+    state.setdefault("runs", {})
+    state.setdefault("wall_time_s", 0.0)
+    for seed in cfg.seeds:
+        if str(seed) in state["runs"]:
+            continue
+        t0 = time.time()
+        state["runs"][str(seed)] = ke.offline_rl_runs(cfg, [seed], workers)[0]
+        state["wall_time_s"] += time.time() - t0
+        write_json_atomic(partial, state)
+        r = state["runs"][str(seed)]
+        msg = f"seed {seed}: " + ", ".join(f"{a} {r[a]['final']:.0f}" for a in ke.RL_ARMS) + f" ({time.time() - t0:.0f} s)"
+        with open(log, "a") as fh:
+            fh.write(json.dumps({"time": time.time(), "seed": seed, "message": msg}) + "\n")
+        if progress:
+            print(msg, flush=True)
+    runs = [state["runs"][str(s)] for s in cfg.seeds]
+    return {"preset": preset, "command": command_line(), "seeds": cfg.seeds, "wall_time_s": state["wall_time_s"],
+            "offline_rl": ke.offline_rl_summary(cfg, runs), "config": state["config"], "cpu": cpu_info(),
+            "threads_per_job": 1, "versions": versions()}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--preset", choices=PRESETS, default=None, help="budget (default: $MILO_PRESET or smoke)")
+    ap.add_argument("--out", required=True, help="path of the JSON file to write")
+    ap.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core)")
+    ap.add_argument("--no-progress", action="store_true", help="no progress lines on stdout")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    before = torch.get_num_threads()
+    try:
+        res = run(get_preset(args.preset), out, args.workers, progress=not args.no_progress)
+    finally:
+        torch.set_num_threads(before)
+    write_json_atomic(out, res)
+    out.with_name(out.name + ".partial.json").unlink(missing_ok=True)
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -66,7 +66,7 @@ def add_variant_arguments(q) -> None:
 def add_result_arguments(p) -> None:
     """The options that name one committed MILO result (for the scripts that diagnose a run)."""
     p.add_argument("--task", required=True)
-    p.add_argument("--method", default="milo", choices=[m for m in mx.METHODS if m.startswith("milo")])
+    p.add_argument("--method", default="milo", choices=mx.LOOP_METHODS)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", default=None, choices=PRESETS)
     add_variant_arguments(p)
@@ -137,7 +137,7 @@ def cmd_run(a) -> Path:
             not all(torch.isfinite(p).all() for p in policy.parameters()):
         raise SystemExit(f"{spec.name} {a.method} seed {a.seed}: the final policy or its return is not finite "
                          f"(return {f['return_mean']}); nothing written to {out}")
-    if a.method.startswith("milo") and len(res["curve"]) != cfg.iterations:
+    if a.method in mx.LOOP_METHODS and len(res["curve"]) != cfg.iterations:
         raise SystemExit(f"{spec.name} {a.method} seed {a.seed}: the curve has {len(res['curve'])} rows, expected "
                          f"{cfg.iterations}; nothing written to {out}")
     res |= {"command": command_line(), "versions": versions(), "wall_s": time.time() - t0,
@@ -212,7 +212,7 @@ def plan_run(argv) -> dict:
     cfg, variant = variant_of(a, spec.name, preset)
     out = result_folder(a, spec.name, preset, variant) / f"{a.method}_seed{a.seed}.json"
     key = None
-    if a.method.startswith("milo"):   # the data's place and mx.prepare's ensemble cache fields
+    if a.method in mx.LOOP_METHODS:   # the data's place and mx.prepare's ensemble cache fields
         key = (preset, str(Path(a.data_dir).resolve()), str(Path(a.results).resolve()), cfg.n_offline,
                json.dumps(mx.ensemble_identity(spec.name, cfg, a.seed), sort_keys=True))
     return {"result": out, "ensemble_key": key, "task": spec.name, "method": a.method, "seed": a.seed,

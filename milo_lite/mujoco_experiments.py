@@ -21,7 +21,7 @@ import torch
 from . import mujoco_data
 from .bc import BCConfig, behaviour_cloning
 from .checks import integer, number_in
-from .envs import action_bounds, get_task, make, termination_fn
+from .envs import action_bounds, get_task, make, reward_fn, termination_fn
 from .io import MAX_ROWS, FileCheckError, file_lock, load_state_checked, load_torch, read_json, write_json_atomic
 from .milo import Milo, MiloConfig
 from .mmd import RFF_KINDS, check_lambda
@@ -33,7 +33,15 @@ from .stats import sample_std
 from .utils import torch_threads
 from .valuedice import ValueDiceConfig, valuedice
 
-METHODS = ("milo", "milo_no_penalty", "bc_expert", "bc_offline_expert", "valuedice")
+METHODS = ("milo", "milo_no_penalty", "bc_expert", "bc_offline_expert", "valuedice", "rl", "rl_no_penalty")
+LOOP_METHODS = ("milo", "milo_no_penalty", "rl", "rl_no_penalty")
+"""The methods that run the MILO loop in the seed's fitted ensemble: imitation (the MMD cost) and
+offline RL (the task's known cost, paper "Specialization to offline RL"), each with and without b."""
+RL_LAMBDA = 0.5
+"""Offline RL's lambda: (1 - lambda) c + lambda b = (c + b) / 2, the paper's argmin_pi E[c + b] with
+b on [0, 1] and c on the scale of :func:`known_cost` (chosen before any run, the pendulum's too)."""
+RL_REWARD_QUANTILE = 0.99
+"""The known cost is -r / r_ref with r_ref this quantile of r over the offline transitions."""
 # the paper's lambda_penalty table (the authors' code uses 2.5e-3 for Hopper)
 PAPER_LAMBDA = {"Hopper": 2.5e-4, "Walker2d": 1e-7, "HalfCheetah": 1e-4, "Ant": 1e-4, "Humanoid": 5e-4}
 EVAL_SEED = 3_000_000
@@ -88,7 +96,8 @@ class ReproConfig:
     the simulator clamps it to the control range and the authors clip before the model step."""
     state_norm: str = "fixed"
     """When a model rollout that leaves the data ends: 'fixed' at ||s|| >= 1e3 (a diverging model),
-    'expert' at ||s|| >= 2 max ||s_e|| over the expert pairs (the authors' rule)."""
+    'expert' at ||s|| >= 2 max ||s_e|| over the expert pairs (the authors' rule; offline RL, which
+    has no expert data, over the offline states)."""
     rff_kind: str = "gaussian"
     """MMD features: 'gaussian' (the paper's RBF kernel) or 'uniform' (the authors' frequencies, the
     cost scale for which the paper's lambda table was set)."""
@@ -298,9 +307,41 @@ def paper_score(task: str, method: str, variant: str = "main"):
     return None if cov is None or col is None else cov[col]
 
 
-def penalty_weight(task: str, cfg: ReproConfig) -> float:
-    """The lambda of the cost (1 - lambda) f + lambda b: the config's, or the paper's for the task."""
+def penalty_weight(task: str, cfg: ReproConfig, method: str = "milo") -> float:
+    """The lambda of the cost (1 - lambda) f + lambda b: for imitation the config's, or the paper's
+    for the task; for offline RL ``RL_LAMBDA``."""
+    if is_rl(method):
+        return RL_LAMBDA
     return PAPER_LAMBDA[get_task(task).name] if cfg.lambda_penalty is None else cfg.lambda_penalty
+
+
+def is_rl(method: str) -> bool:
+    """Offline RL with the known cost (rather than imitation)."""
+    return method in ("rl", "rl_no_penalty")
+
+
+def check_loop_method(method: str) -> None:
+    if method not in LOOP_METHODS:
+        raise ValueError(f"method {method!r} does not run the MILO loop; expected one of {LOOP_METHODS}")
+
+
+def known_cost(task: str, offline: dict, batch_size: int = 65536) -> tuple:
+    """(c, r_ref): offline RL's known cost c(s, a, s') = -r(s, a, s') / r_ref, r the task's reward
+    (the simulator's, in torch: :func:`milo_lite.envs.reward_fn`) and r_ref the
+    ``RL_REWARD_QUANTILE`` quantile of r over the offline transitions. c is about -1 at the best
+    rewards the data shows, the size of MILO's clamped cost, so b on [0, 1] weighs alike; it stays
+    negative where r > 0, so that surviving pays, as the healthy bonus makes it in the simulator."""
+    reward = reward_fn(task)
+    s, a, s2 = offline["s"], offline["a"], offline["s_next"]
+    r = torch.cat([reward(s[i:i + batch_size], a[i:i + batch_size], s2[i:i + batch_size])
+                   for i in range(0, len(s), batch_size)]).double()
+    if len(r) == 0:
+        raise ValueError(f"{task}: the known cost needs offline transitions, got none")
+    r_ref = float(np.quantile(r.numpy(), RL_REWARD_QUANTILE))
+    if not r_ref > 0:
+        raise ValueError(f"{task}: the {RL_REWARD_QUANTILE} quantile of the offline rewards is {r_ref}; the cost "
+                         "-r / r_ref needs it > 0")
+    return (lambda s, a, s_next: -reward(s, a, s_next) / r_ref), r_ref
 
 
 def policy_hidden(method: str, cfg) -> tuple:
@@ -504,16 +545,21 @@ def resumable(old: dict, new: dict) -> bool:
     return n_old <= n_new and {**old, "config": old_cfg} == {**new, "config": new_cfg}
 
 
-def milo_config(task: str, cfg: ReproConfig, seed: int, use_penalty: bool, progress: bool = False) -> MiloConfig:
-    """The MILO loop's settings of one run of ``cfg`` (the paper's lambda unless cfg sets one)."""
+def milo_config(task: str, cfg: ReproConfig, seed: int, use_penalty: bool, progress: bool = False,
+                rl: bool = False) -> MiloConfig:
+    """The MILO loop's settings of one run of ``cfg`` (the paper's lambda unless cfg sets one). With
+    ``rl`` offline RL's: no expert data reaches the policy (no BC term, no starts from expert states),
+    the known cost used as it is, lambda ``RL_LAMBDA``; everything else as MILO's."""
     spec = get_task(task)
-    return MiloConfig(iterations=cfg.iterations, rollouts_per_iter=max(1, cfg.samples_per_iter // spec.horizon),
-                      min_samples=cfg.samples_per_iter if cfg.fill_samples else None,
-                      horizon=spec.horizon, lambda_penalty=penalty_weight(task, cfg), use_penalty=use_penalty,
-                      seed=10_000 + seed, normalize_w=cfg.normalize_w, cost_clip=cfg.cost_clip, npg=cfg.npg,
-                      pg=cfg.pg, progress=progress, checkpoint_every=5,
-                      initial_start_fraction=cfg.initial_start_fraction, rff_kind=cfg.rff_kind,
-                      action_clip=symmetric_bound(task) if cfg.clip_actions else None)
+    rl_fields = dict(cost_clip="none", expert_start_fraction=0.0, npg=replace(cfg.npg, bc_coef=0.0)) if rl else {}
+    return MiloConfig(**{**dict(
+        iterations=cfg.iterations, rollouts_per_iter=max(1, cfg.samples_per_iter // spec.horizon),
+        min_samples=cfg.samples_per_iter if cfg.fill_samples else None,
+        horizon=spec.horizon, lambda_penalty=penalty_weight(task, cfg, "rl" if rl else "milo"), use_penalty=use_penalty,
+        seed=10_000 + seed, normalize_w=cfg.normalize_w, cost_clip=cfg.cost_clip, npg=cfg.npg,
+        pg=cfg.pg, progress=progress, checkpoint_every=5,
+        initial_start_fraction=cfg.initial_start_fraction, rff_kind=cfg.rff_kind,
+        action_clip=symmetric_bound(task) if cfg.clip_actions else None), **rl_fields})
 
 
 def symmetric_bound(task: str) -> float:
@@ -525,22 +571,30 @@ def symmetric_bound(task: str) -> float:
 
 
 def milo_loop(prep: dict, cfg: ReproConfig, mcfg: MiloConfig, policy: GaussianPolicy, value: ValueFunction,
-              eval_fn=None, out_dir=None) -> Milo:
+              eval_fn=None, out_dir=None, known_cost_fn=None) -> Milo:
     """The MILO loop on one seed's prepared data and ensemble, with the task's termination and the
-    run's rule for rollouts that leave the data."""
+    run's rule for rollouts that leave the data (offline RL: with ``known_cost_fn``)."""
     task = prep["task"]
+    # offline RL has no expert data: the authors' rule 2 max ||s|| over the offline states instead
+    ref_s = prep["expert"]["s"] if known_cost_fn is None else prep["offline"]["s"]
     return Milo(prep["ensemble"], prep["offline"], prep["expert"], policy, value, mcfg,
                 terminated_fn=termination_fn(task), eval_fn=eval_fn, out_dir=out_dir,
-                max_state_norm=state_norm_bound(cfg, prep["expert"]["s"]), bc_expert=prep["expert_bc"],
-                initial_states=prep["offline"]["initial_s"])
+                max_state_norm=state_norm_bound(cfg, ref_s), bc_expert=prep["expert_bc"],
+                initial_states=prep["offline"]["initial_s"], known_cost_fn=known_cost_fn)
 
 
-def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir=None, progress: bool = False) -> dict:
+def run_milo(prep: dict, cfg: ReproConfig, seed: int, method: str = "milo", out_dir=None,
+             progress: bool = False) -> dict:
+    """One run of the loop: ``method`` is imitation ('milo', 'milo_no_penalty') or offline RL with
+    the known cost ('rl', 'rl_no_penalty'), in the same ensemble, penalty and NPG."""
+    check_loop_method(method)
     task = prep["task"]
     spec = get_task(task)
     pol = new_policy(task, cfg, seed)
     val = ValueFunction(spec.obs_dim, cfg.value_hidden, generator=torch.Generator().manual_seed(seed + 1))
-    lam = penalty_weight(task, cfg)
+    use_penalty, rl = not method.endswith("no_penalty"), is_rl(method)
+    lam = penalty_weight(task, cfg, method)
+    cost_fn, r_ref = known_cost(task, prep["offline"]) if rl else (None, None)
     t0 = time.time()
 
     def evaluate_cb(policy, it):   # reporting only: the loop never reads it
@@ -551,22 +605,29 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, use_penalty: bool, out_dir
 
     if out_dir is not None:   # a checkpoint of another configuration or other data is not resumed
         out_dir = Path(out_dir)
-        run_key = json.loads(json.dumps({"data": json.loads(prep["key"]), "config": asdict(cfg),
-                                         "use_penalty": use_penalty, "lambda_penalty": lam}))
+        run_key = {"data": json.loads(prep["key"]), "config": asdict(cfg), "use_penalty": use_penalty,
+                   "lambda_penalty": lam}
+        if rl:      # (MILO's key as before, so that its checkpoints resume)
+            run_key |= {"known_cost": True, "reward_scale": r_ref}
+        run_key = json.loads(json.dumps(run_key))
         key_file = out_dir / "run_key.json"
         if key_file.exists() and not resumable(read_json(key_file, "run key", f"delete {out_dir} to start over"),
                                                 run_key):
             raise ValueError(f"{out_dir} holds a checkpoint of another configuration, other data or more "
                              f"iterations than {cfg.iterations}; delete it to start over")
         write_json_atomic(key_file, run_key)
-    m = milo_loop(prep, cfg, milo_config(task, cfg, seed, use_penalty, progress), pol, val, eval_fn=evaluate_cb,
-                  out_dir=out_dir)
+    m = milo_loop(prep, cfg, milo_config(task, cfg, seed, use_penalty, progress, rl), pol, val, eval_fn=evaluate_cb,
+                  out_dir=out_dir, known_cost_fn=cost_fn)
     resumed = m.iteration
     if resumed and m.history and "wall_s" in m.history[-1]:
         t0 -= m.history[-1]["wall_s"]        # the curve's wall time continues across a resume
     hist = m.run()
     ev = evaluate(task, pol, cfg.eval_episodes)   # the last iterate, never the best one
-    return {"curve": hist, "final": ev, "policy": pol, "resumed_from_iteration": resumed}
+    out = {"curve": hist, "final": ev, "policy": pol, "resumed_from_iteration": resumed}
+    if rl:
+        out["known_cost"] = {"cost": "-r(s, a, s') / reward_scale, r the task's reward", "reward_scale": r_ref,
+                             "reward_quantile": RL_REWARD_QUANTILE}
+    return out
 
 
 # ---- the statistics a summary reports -------------------------------------------------------
@@ -605,7 +666,7 @@ def paired_difference(a: list[dict], b: list[dict], key: str = "normalized") -> 
 def summarize(results: dict) -> dict:
     """{method: row} for ``{method: [result dicts]}``: the last iterate's normalised scores (mean and
     sample std over seeds), the late-half mean and the fall rate (mean over seeds), and under
-    "paired" milo minus milo_no_penalty seed by seed."""
+    "paired" milo minus milo_no_penalty (and rl minus rl_no_penalty) seed by seed."""
     rows = {}
     for m, res in results.items():
         sc = np.array([r["final"]["normalized"] for r in res])
@@ -619,8 +680,10 @@ def summarize(results: dict) -> dict:
                    "fall_rate": float(np.mean([x["fall_rate"] for x in late])),
                    "return_mean": float(np.mean([r["final"]["return_mean"] for r in res]))}
     out = {"methods": rows}
-    if "milo" in results and "milo_no_penalty" in results:
-        out["paired"] = {"milo - milo_no_penalty": paired_difference(results["milo"], results["milo_no_penalty"])}
+    pairs = {f"{m} - {m}_no_penalty": paired_difference(results[m], results[f"{m}_no_penalty"])
+             for m in ("milo", "rl") if m in results and f"{m}_no_penalty" in results}
+    if pairs:
+        out["paired"] = pairs
     return out
 
 
@@ -641,21 +704,22 @@ def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="
     t0 = time.time()
     # the ensemble cache (default: scratch) is keyed by data and fit, so variants may share it
     prep = prepare(spec.name, cfg, seed, preset, data_dir, cache_dir=ensemble_cache or scratch, device=device,
-                   need_model=method.startswith("milo"), progress=progress)
+                   need_model=method in LOOP_METHODS, progress=progress)
     if method.startswith("bc_"):
         res = run_bc(prep, cfg, seed, method[3:])
     elif method == "valuedice":
         res = run_valuedice(prep, cfg, seed)
     else:
         out = None if scratch is None else Path(scratch) / f"{method}_seed{seed}"
-        res = run_milo(prep, cfg, seed, method == "milo", out_dir=out, progress=progress)
+        res = run_milo(prep, cfg, seed, method, out_dir=out, progress=progress)
     from .data_policies import load_policies
     pols = load_policies(spec.name, data_dir)["policies"]
     r_exp, r_rand = pols["expert"]["return_mean"], pols["random"]["return_mean"]
     final = res["final"]
-    lam = penalty_weight(spec.name, cfg)
+    lam = penalty_weight(spec.name, cfg, method)
+    extra = {"known_cost": res["known_cost"]} if "known_cost" in res else {}
     return {"task": spec.name, "method": method, "seed": seed, "preset": preset, "config": asdict(cfg),
-            "lambda_penalty": lam if method.startswith("milo") else None,
+            "lambda_penalty": lam if method in LOOP_METHODS else None, **extra,
             "offline": prep["offline_level"], "n_offline": len(prep["offline"]["s"]),
             "n_expert_pairs": len(prep["expert"]["s"]), "data_sha256": prep["data_sha256"], "ensemble_fit": prep["fit"],
             "curve": res["curve"], "final": {**final, **score(final["return_mean"], r_exp, r_rand)},

@@ -15,6 +15,9 @@ METHOD_COLORS = {
     "milo_knr": "#1f77b4",
     "milo_gp": "#2ca02c",
     "valuedice": "#8c564b",
+    "rl": "#2ca02c",
+    "rl_no_penalty": "#bcbd22",
+    "behaviour": "#7f7f7f",
     "bound": "#7f7f7f",
 }
 METHOD_COLORS["bc"] = METHOD_COLORS["bc_expert"]
@@ -29,6 +32,9 @@ METHOD_LABELS = {
     "milo_knr": "MILO (KNR)",
     "milo_gp": "MILO (GP)",
     "valuedice": "ValueDICE (offline)",
+    "rl": "offline RL",
+    "rl_no_penalty": "offline RL, no penalty",
+    "behaviour": "behaviour policy",
     "bc": "BC (expert data)",
     "bound": "Theorem 1 bound",
 }
@@ -41,6 +47,9 @@ METHOD_SHORT = {
     "milo_knr": "MILO\n(KNR)",
     "milo_gp": "MILO\n(GP)",
     "valuedice": "Value\nDICE",
+    "rl": "offline\nRL",
+    "rl_no_penalty": "offline RL\nno penalty",
+    "behaviour": "behaviour",
     "bc": "BC\nexpert",
 }
 

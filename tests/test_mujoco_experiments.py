@@ -446,3 +446,60 @@ def test_a_variant_field_without_help_or_with_an_unknown_type_is_refused(monkeyp
         monkeypatch.setattr(reproduce.mx, "Variant", cls)
         with pytest.raises(TypeError, match=match):
             reproduce.add_variant_arguments(argparse.ArgumentParser())
+
+
+def test_offline_rl_charges_the_simulators_reward_and_no_expert_data_reaches_its_policy(fake_hopper_data, monkeypatch):
+    """The rl methods: c = -r / r_ref with r the reward the simulator recorded in the offline file and
+    r_ref its 0.99 quantile; the loop's reward is -((1 - lambda) c + lambda b) with lambda 1/2, no BC
+    term, every rollout starts at an offline state; and the expert pairs do not change the policy
+    (imitation's do, so the comparison can fail)."""
+    from milo_lite import milo as milo_mod
+    cfg = replace(mx.config_for("Hopper", "smoke"), state_norm="expert", iterations=2)
+    prep = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data)
+    off = np.load(fake_hopper_data / "Hopper" / "smoke" / f"offline_{prep['offline_level']}.npz")
+    n = len(prep["offline"]["s"])
+    cost, r_ref = mx.known_cost("Hopper", prep["offline"])
+    assert r_ref > 0 and r_ref == pytest.approx(np.quantile(off["r"][:n], mx.RL_REWARD_QUANTILE), rel=1e-5)
+    c = cost(prep["offline"]["s"], prep["offline"]["a"], prep["offline"]["s_next"])
+    np.testing.assert_allclose(c.numpy(), -off["r"][:n] / r_ref, rtol=1e-4, atol=1e-5)
+
+    seen, real = [], milo_mod.policy_update
+    monkeypatch.setattr(milo_mod, "policy_update", lambda p, v, batch, reward, npg, *rest: (
+        seen.append((batch, reward.clone(), npg.bc_coef)), real(p, v, batch, reward, npg, *rest))[1])
+
+    def final_policy(method, expert):
+        p = dict(prep, expert=expert, expert_bc={k: expert[k] for k in ("s", "a")})
+        rl = mx.is_rl(method)
+        mcfg = mx.milo_config("Hopper", cfg, 0, True, rl=rl)
+        pol = mx.new_policy("Hopper", cfg, 0)
+        val = ValueFunction(12, hidden=(8,), generator=torch.Generator().manual_seed(1))
+        loop = mx.milo_loop(p, cfg, mcfg, pol, val, known_cost_fn=cost if rl else None)
+        loop.run()
+        return torch.cat([q.detach().flatten() for q in pol.parameters()]), loop
+
+    pol_rl, loop = final_policy("rl", prep["expert"])
+    assert loop.cfg.lambda_penalty == mx.RL_LAMBDA == 0.5 and loop.cfg.cost_clip == "none"
+    assert loop.env.max_state_norm == pytest.approx(2 * float(prep["offline"]["s"].norm(dim=-1).max()))
+    batch, reward, bc_coef = seen[0]
+    m = batch.mask.bool()
+    expect = -(0.5 * cost(batch.s, batch.a, batch.s_next) + 0.5 * batch.extra["penalty"])
+    assert bc_coef == 0.0
+    torch.testing.assert_close(reward[m], expect[m])
+    starts = batch.s[:, 0]
+    assert (starts[:, None, :] == prep["offline"]["s"][None]).all(-1).any(1).all()
+    # other expert pairs of the same size: the same offline RL policy, another MILO policy
+    g = torch.Generator().manual_seed(5)
+    other = {k: v[torch.randperm(len(v), generator=g)] + 0.3 for k, v in prep["expert"].items()}
+    assert torch.equal(final_policy("rl", other)[0], pol_rl)
+    assert not torch.equal(final_policy("milo", other)[0], final_policy("milo", prep["expert"])[0])
+
+
+def test_offline_rl_summary_pairs_each_penalty_ablation():
+    def r(m, seed, score):
+        return {"seed": seed, "method": m, "expert_return": 1.0, "curve": [],
+                "final": {"normalized": score, "normalized_random": score, "return_mean": score}}
+    res = {"rl": [r("rl", 0, 0.5), r("rl", 1, 0.7)], "rl_no_penalty": [r("rl_no_penalty", 0, 0.2), r("rl_no_penalty", 1, 0.6)],
+           "milo": [r("milo", 0, 0.9)]}
+    out = mx.summarize(res)
+    assert set(out["paired"]) == {"rl - rl_no_penalty"}
+    assert out["paired"]["rl - rl_no_penalty"]["differences"] == pytest.approx([0.3, 0.1])

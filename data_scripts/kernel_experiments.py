@@ -13,11 +13,9 @@ with the same arguments continues after the last finished one.  Progress lines g
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from dataclasses import asdict
 from pathlib import Path
-
 
 import torch
 
@@ -25,46 +23,29 @@ from milo_lite import kernel_experiments as ke
 from milo_lite import seed_everything
 from milo_lite.presets import PRESETS, get_preset
 from milo_lite.utils import command_line, versions
-from milo_lite.io import read_json, write_json_atomic
+from milo_lite.io import ResumableRun
 
 
-def run(preset: str, out: Path, progress: bool = True, threads: int = 2) -> dict:
+def run(preset: str, out: Path, progress: bool = True, threads: int = 2) -> tuple:
     cfg = ke.config_for_preset(preset)
     seed_everything(0)      # library calls take explicit generators; this pins anything global
     torch.set_num_threads(threads)
-    partial = out.with_name(out.name + ".partial.json")
-    log = out.with_name(out.name + ".log.jsonl")
-    state = read_json(partial, "partial result", "delete it to start over") if partial.exists() else {}
-    if state and (state.get("preset") != preset or state.get("config") != json.loads(json.dumps(asdict(cfg)))):
-        raise SystemExit(f"{partial} belongs to another preset or configuration: delete it to start over")
-    state.setdefault("preset", preset)
-    state.setdefault("config", asdict(cfg))
-    state.setdefault("sections", {})
-    state.setdefault("wall_time_s", 0.0)
-
-    def note(msg: str) -> None:
-        with open(log, "a") as fh:
-            fh.write(json.dumps({"time": time.time(), "message": msg}) + "\n")
-        if progress:
-            print(msg, flush=True)
-
-    sections = [("knr", lambda: ke.knr_experiments(cfg, sweeps=False, progress=note)),
-                ("knr_sweeps", lambda: ke.knr_sweeps(cfg, progress=note)),
-                ("gp", lambda: ke.gp_experiments(cfg, progress=note))]
+    state = ResumableRun(out, preset, asdict(cfg), progress)
+    sections = [("knr", lambda: ke.knr_experiments(cfg, sweeps=False, progress=state.note)),
+                ("knr_sweeps", lambda: ke.knr_sweeps(cfg, progress=state.note)),
+                ("gp", lambda: ke.gp_experiments(cfg, progress=state.note))]
     for name, fn in sections:
-        if name in state["sections"]:
-            note(f"section {name}: already done, skipped")
+        if state.done(name):
+            state.note(f"section {name}: already done, skipped")
             continue
         t0 = time.time()
-        state["sections"][name] = fn()
-        state["wall_time_s"] += time.time() - t0
-        write_json_atomic(partial, state)
-        note(f"section {name}: done in {time.time() - t0:.0f} s")
-    s = state["sections"]
+        state.record(name, fn(), time.time() - t0)
+        state.note(f"section {name}: done in {time.time() - t0:.0f} s")
+    s = state.parts
     knr = dict(s["knr"], sweeps=s["knr_sweeps"])
-    res = {"preset": preset, "command": command_line(), "seeds": cfg.seeds, "wall_time_s": state["wall_time_s"],
-           "knr": knr, "gp": s["gp"], "config": state["config"], "versions": versions()}
-    return res
+    res = {"preset": preset, "command": command_line(), "seeds": cfg.seeds, "wall_time_s": state.wall_time_s,
+           "knr": knr, "gp": s["gp"], "config": state.config, "versions": versions()}
+    return res, state
 
 
 def main(argv=None) -> int:
@@ -76,9 +57,8 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    res = run(get_preset(args.preset), out, progress=not args.no_progress, threads=args.threads)
-    write_json_atomic(out, res)
-    out.with_name(out.name + ".partial.json").unlink(missing_ok=True)
+    res, state = run(get_preset(args.preset), out, progress=not args.no_progress, threads=args.threads)
+    state.finish(res)
     print(f"wrote {out} in {res['wall_time_s']:.1f} s")
     return 0
 

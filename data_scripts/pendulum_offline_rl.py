@@ -12,7 +12,6 @@ CPU, library versions and wall time.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -21,7 +20,7 @@ import torch
 
 from milo_lite import kernel_experiments as ke
 from milo_lite import seed_everything
-from milo_lite.io import read_json, write_json_atomic
+from milo_lite.io import ResumableRun
 from milo_lite.presets import PRESETS, get_preset
 from milo_lite.utils import command_line, cpu_info, versions
 
@@ -30,33 +29,19 @@ def run(preset: str, out: Path, workers: int | None = None, progress: bool = Tru
     cfg = ke.config_for_preset(preset)
     seed_everything(0)      # library calls take explicit generators; this pins anything global
     torch.set_num_threads(1)    # as each worker: the numbers do not depend on --workers
-    partial = out.with_name(out.name + ".partial.json")
-    log = out.with_name(out.name + ".log.jsonl")
-    config = json.loads(json.dumps(asdict(cfg)))
-    state = read_json(partial, "partial result", "delete it to start over") if partial.exists() else {}
-    if state and (state.get("preset") != preset or state.get("config") != config):
-        raise SystemExit(f"{partial} belongs to another preset or configuration: delete it to start over")
-    state.setdefault("preset", preset)
-    state.setdefault("config", config)
-    state.setdefault("runs", {})
-    state.setdefault("wall_time_s", 0.0)
+    state = ResumableRun(out, preset, asdict(cfg), progress)
     for seed in cfg.seeds:
-        if str(seed) in state["runs"]:
+        if state.done(seed):
             continue
         t0 = time.time()
-        state["runs"][str(seed)] = ke.offline_rl_runs(cfg, [seed], workers)[0]
-        state["wall_time_s"] += time.time() - t0
-        write_json_atomic(partial, state)
-        r = state["runs"][str(seed)]
-        msg = f"seed {seed}: " + ", ".join(f"{a} {r[a]['final']:.0f}" for a in ke.RL_ARMS) + f" ({time.time() - t0:.0f} s)"
-        with open(log, "a") as fh:
-            fh.write(json.dumps({"time": time.time(), "seed": seed, "message": msg}) + "\n")
-        if progress:
-            print(msg, flush=True)
-    runs = [state["runs"][str(s)] for s in cfg.seeds]
-    return {"preset": preset, "command": command_line(), "seeds": cfg.seeds, "wall_time_s": state["wall_time_s"],
-            "offline_rl": ke.offline_rl_summary(cfg, runs), "config": state["config"], "cpu": cpu_info(),
-            "threads_per_job": 1, "versions": versions()}
+        r = ke.offline_rl_runs(cfg, [seed], workers)[0]
+        state.record(seed, r, time.time() - t0)
+        state.note(f"seed {seed}: " + ", ".join(f"{a} {r[a]['final']:.0f}" for a in ke.RL_ARMS)
+                   + f" ({time.time() - t0:.0f} s)", seed=seed)
+    runs = [state.parts[str(s)] for s in cfg.seeds]
+    return {"preset": preset, "command": command_line(), "seeds": cfg.seeds, "wall_time_s": state.wall_time_s,
+            "offline_rl": ke.offline_rl_summary(cfg, runs), "config": state.config, "cpu": cpu_info(),
+            "threads_per_job": 1, "versions": versions()}, state
 
 
 def main(argv=None) -> int:
@@ -70,11 +55,10 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     before = torch.get_num_threads()
     try:
-        res = run(get_preset(args.preset), out, args.workers, progress=not args.no_progress)
+        res, state = run(get_preset(args.preset), out, args.workers, progress=not args.no_progress)
     finally:
         torch.set_num_threads(before)
-    write_json_atomic(out, res)
-    out.with_name(out.name + ".partial.json").unlink(missing_ok=True)
+    state.finish(res)
     print(f"wrote {out}")
     return 0
 

@@ -224,3 +224,60 @@ def check_writable(folder) -> Path:
     except OSError as e:
         raise PermissionError(f"cannot write results to {folder}: {e.strerror or e}") from None
     return folder
+
+
+# ---- long scripts ---------------------------------------------------------------------------
+
+class ResumableRun:
+    """The state of a long script that writes one result file ``out``, kept between its parts:
+    ``OUT.partial.json`` holds the parts finished so far (saved whole after each one) and ``OUT.log.jsonl``
+    one progress line per event. A rerun with the same preset and configuration skips the finished
+    parts; another preset or configuration is refused, not mixed in."""
+
+    def __init__(self, out, preset: str, config: dict, progress: bool = True):
+        self.out = Path(out)
+        self.partial = self.out.with_name(self.out.name + ".partial.json")
+        self.log = self.out.with_name(self.out.name + ".log.jsonl")
+        self.progress = progress
+        config = json.loads(json.dumps(to_builtin(config)))
+        state = read_json(self.partial, "partial result", "delete it to start over") if self.partial.exists() else {}
+        if state and (state.get("preset") != preset or state.get("config") != config):
+            raise SystemExit(f"{self.partial} belongs to another preset or configuration: delete it to start over")
+        self.state = {"preset": preset, "config": config, "parts": {}, "wall_time_s": 0.0} | state
+
+    @property
+    def parts(self) -> dict:
+        """{name: value} of the finished parts, in the order they finished."""
+        return self.state["parts"]
+
+    @property
+    def config(self) -> dict:
+        return self.state["config"]
+
+    @property
+    def wall_time_s(self) -> float:
+        """Seconds spent in the finished parts, over every run that made them."""
+        return self.state["wall_time_s"]
+
+    def done(self, name: str) -> bool:
+        return str(name) in self.parts
+
+    def record(self, name: str, value, wall_s: float) -> None:
+        """Keep a finished part and its time (the partial file is replaced whole)."""
+        self.parts[str(name)] = value
+        self.state["wall_time_s"] += wall_s
+        write_json_atomic(self.partial, self.state)
+
+    def note(self, message: str, **fields) -> None:
+        """One progress line: appended to the log (with the time and ``fields``), printed with ``progress``."""
+        import time
+        with open(self.log, "a") as fh:
+            fh.write(json.dumps({"time": time.time(), **fields, "message": message}) + "\n")
+        if self.progress:
+            print(message, flush=True)
+
+    def finish(self, result: dict) -> Path:
+        """Write the result file (atomically), then drop the partial state."""
+        path = write_json_atomic(self.out, result)
+        self.partial.unlink(missing_ok=True)
+        return path

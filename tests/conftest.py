@@ -1,4 +1,6 @@
+import importlib.util
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -70,3 +72,18 @@ def make_fake_task_data(root, task="Hopper", offline_size=300, expert_episodes=3
 @pytest.fixture(scope="session")
 def fake_hopper_data(tmp_path_factory):
     return make_fake_task_data(tmp_path_factory.mktemp("fake_hopper"))
+
+
+@pytest.fixture
+def data_script(monkeypatch):
+    """``data_script(name)``: the module of ``data_scripts/<name>.py``, loaded afresh (its folder on
+    sys.path for the test's length), for tests that call a script's functions or its main()."""
+    folder = Path(__file__).resolve().parents[1] / "data_scripts"
+    monkeypatch.syspath_prepend(str(folder))
+
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(f"data_scripts_{name}", folder / f"{name}.py")
+        mod = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(mod)
+        return mod
+    return load

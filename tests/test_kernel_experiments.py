@@ -1,25 +1,20 @@
 """The kernel chapters' experiment script at a tiny budget: schema, determinism, resume."""
 import json
-import sys
-from pathlib import Path
 
 import pytest
 
 from milo_lite import kernel_experiments as ke
 
-ROOT = Path(__file__).resolve().parents[1]
 TINY = ke.KernelConfig(seeds=[0], iterations=2, eval_every=1, eval_episodes=3, n_o_grid=[250, 500],
                        calibration_draws=2, n_e_grid=[50], behaviour_grid=["random"], sweep_seeds=[0],
                        gp_n_offline=200, gp_hyper_points=80, gp_features=100, rollouts_per_iter=10)
 
 
 @pytest.fixture
-def script(monkeypatch):
-    sys.path.insert(0, str(ROOT / "data_scripts"))
-    import kernel_experiments as ks
+def script(data_script, monkeypatch):
+    ks = data_script("kernel_experiments")
     monkeypatch.setattr(ks.ke, "config_for_preset", lambda preset: TINY)
-    yield ks
-    sys.path.remove(str(ROOT / "data_scripts"))
+    return ks
 
 
 def test_script_writes_the_issue_schema_and_is_deterministic(script, tmp_path):
@@ -58,12 +53,12 @@ def test_script_resumes_after_a_finished_section(script, tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         script.main(["--preset", "smoke", "--out", str(path), "--no-progress"])
     partial = json.loads((tmp_path / "r.json.partial.json").read_text())
-    assert list(partial["sections"]) == ["knr"]
+    assert list(partial["parts"]) == ["knr"]
     monkeypatch.setattr(script.ke, "knr_sweeps", real)
     monkeypatch.setattr(script.ke, "knr_experiments", lambda *a, **k: pytest.fail("finished section rerun"))
     assert script.main(["--preset", "smoke", "--out", str(path), "--no-progress"]) == 0
     r = json.loads(path.read_text())
-    assert r["knr"]["bc"] == partial["sections"]["knr"]["bc"] and "sweeps" in r["knr"]
+    assert r["knr"]["bc"] == partial["parts"]["knr"]["bc"] and "sweeps" in r["knr"]
     assert not (tmp_path / "r.json.partial.json").exists()
 
 

@@ -2,8 +2,6 @@
 and the script at a tiny budget (schema, determinism, resume after a finished seed)."""
 import json
 import math
-import sys
-from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -12,7 +10,6 @@ import torch
 from milo_lite import kernel_experiments as ke
 from milo_lite.pendulum import Pendulum
 
-ROOT = Path(__file__).resolve().parents[1]
 TINY = ke.KernelConfig(seeds=[0, 1], iterations=2, eval_every=1, eval_episodes=3, gp_n_offline=150,
                        gp_hyper_points=60, rollouts_per_iter=8)
 
@@ -30,12 +27,10 @@ def test_the_cost_is_the_negative_reward_scaled_into_the_unit_interval():
 
 
 @pytest.fixture
-def script(monkeypatch):
-    sys.path.insert(0, str(ROOT / "data_scripts"))
-    import pendulum_offline_rl as sc
+def script(data_script, monkeypatch):
+    sc = data_script("pendulum_offline_rl")
     monkeypatch.setattr(sc.ke, "config_for_preset", lambda preset: TINY)
-    yield sc
-    sys.path.remove(str(ROOT / "data_scripts"))
+    return sc
 
 
 def numbers(path):
@@ -61,7 +56,7 @@ def test_script_schema_determinism_and_resume(script, tmp_path):
         seed0 = ke.offline_rl_runs(TINY, [0], 1)[0]
     finally:
         torch.set_num_threads(before)
-    state = {"preset": "smoke", "config": json.loads(json.dumps(r["config"])), "wall_time_s": 1.0, "runs": {"0": seed0}}
+    state = {"preset": "smoke", "config": json.loads(json.dumps(r["config"])), "wall_time_s": 1.0, "parts": {"0": seed0}}
     (tmp_path / "b.json.partial.json").write_text(json.dumps(state))
     assert script.main(["--preset", "smoke", "--out", str(b), "--workers", "2", "--no-progress"]) == 0
     nb, _ = numbers(b)

@@ -25,7 +25,7 @@ from .knr import KNRModel
 from .pendulum import TASKS, Pendulum, uniform_box
 from .pendulum_data import load_policies, make_datasets
 from .pendulum_experiments import run_bc, run_milo
-from .parallel import per_seed
+from .parallel import in_arm, per_seed
 from .presets import get_preset
 from . import stats
 from .rollouts import CalibratedModelEnv, rollout
@@ -261,16 +261,16 @@ def _knr_seed(cfg: KernelConfig, seed: int, arm: str | None = None) -> dict:
     d = make_data("pendulum", cfg, seed)
     m = fit_knr(d["env"], d["offline"], cfg)
     r = {}
-    if arm in (None, "milo"):
+    if in_arm(arm, "milo"):
         c = relative_condition_number(second_moment(d["env"].features(d["pool"]["s"], d["pool"]["a"])),
                                       second_moment(d["env"].features(d["offline"]["s"], d["offline"]["a"])))
         r = {"beta": m.beta, "rcn": c.value,
              "share_beyond": float((d["pool"]["a"].abs() > cfg.torque_limit + 1e-6).double().mean()),
              "bc": run_bc(d, seed)}
     for key, pen in (("milo", True), ("milo_no_penalty", False)):
-        if arm in (None, key):
+        if in_arm(arm, key):
             r[key] = _milo_return(d, cfg, seed, m, pen)
-    if arm in (None, "milo"):
+    if in_arm(arm, "milo"):
         r["expert"], r["behaviour"] = d["returns"]["expert"], d["returns"]["behaviour"]
     return r
 
@@ -393,10 +393,10 @@ def _gp_seed(cfg: KernelConfig, seed: int, arm: str | None = None) -> dict:
         raise ValueError(f"arm must be one of {GP_ARMS} or None, got {arm!r}")
     gcfg = replace(cfg, torque_limit=2.0)
     d = make_data("pendulum_nonknr", gcfg, seed, n_offline=cfg.gp_n_offline)
-    gp = fit_gp(d["env"], d["offline"], gcfg, seed) if arm in (None, "milo_gp") else None
+    gp = fit_gp(d["env"], d["offline"], gcfg, seed) if in_arm(arm, "milo_gp") else None
     knr = fit_knr(d["env"], d["offline"], gcfg, "union")
     r = {}
-    if arm in (None, "milo_gp"):
+    if in_arm(arm, "milo_gp"):
         s, a = d["pool"]["s"], d["pool"]["a"]
         truth = d["env"].mean_next(s, a)
         r = {"lengthscales": gp.kernel.lengthscales.tolist(),
@@ -404,9 +404,9 @@ def _gp_seed(cfg: KernelConfig, seed: int, arm: str | None = None) -> dict:
              "error_knr": float((knr.predict_mean(s, a) - truth).norm(dim=-1).mean()),
              "bc": run_bc(d, seed)}
     for key, model in (("milo_gp", gp), ("milo_knr", knr)):
-        if arm in (None, key):
+        if in_arm(arm, key):
             r[key] = _milo_return(d, gcfg, seed, model, True)
-    if arm in (None, "milo_gp"):
+    if in_arm(arm, "milo_gp"):
         r["expert"], r["behaviour"] = d["returns"]["expert"], d["returns"]["behaviour"]
     return r
 

@@ -49,6 +49,11 @@ def map_jobs(fn, jobs, workers: int | None = 1, threads: int = 1, progress: bool
     return out
 
 
+def in_arm(arm: str | None, key: str) -> bool:
+    """Whether a job of :func:`per_seed` computes ``key``: its arm is ``key``, or None (the whole seed)."""
+    return arm is None or arm == key
+
+
 def per_seed(fn, cfg, workers: int | None = 1, desc: str | None = None, arms=None, shared=None) -> list:
     """``[fn(cfg, seed) for seed in cfg.seeds]``.  ``workers`` 1: a loop in this process with its torch
     threads as they are; otherwise :func:`map_jobs` (one torch thread per worker, the numbers of a

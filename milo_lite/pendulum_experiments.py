@@ -16,7 +16,7 @@ from .npg import NPGConfig, PGConfig, ValueFunction
 from .penalties import max_pairwise_discrepancy
 from .pendulum import Pendulum, PendulumFeatures, cost_input, uniform_box
 from .pendulum_data import evaluate_policy, load_policies, make_datasets, new_policy
-from .parallel import per_seed
+from .parallel import in_arm, per_seed
 from .presets import get_preset
 
 POLICY_DIR = Path(__file__).resolve().parents[1] / "data" / "pendulum"
@@ -131,12 +131,12 @@ def _seed_runs(cfg: PendulumMiloConfig, seed: int, arm: str | None = None, prep:
         raise ValueError(f"arm must be one of {ARMS} or None, got {arm!r}")
     prep = prepare(cfg, seed) if prep is None else prep
     r = {}
-    if arm in (None, "milo"):
+    if in_arm(arm, "milo"):
         r = {"bc_expert": run_bc(prep, seed, "expert"), "bc_offline_expert": run_bc(prep, seed, "offline_expert")}
     for key, pen in (("milo", True), ("milo_no_penalty", False)):
-        if arm in (None, key):
+        if in_arm(arm, key):
             r[key] = [h["true_return"] for h in run_milo(prep, cfg, seed, pen)]
-    if arm in (None, "milo"):
+    if in_arm(arm, "milo"):
         r["expert"] = evaluate_policy(prep["env"], prep["policies"]["expert"])["mean"]
         r["behaviour"] = evaluate_policy(prep["env"], prep["policies"]["behaviour_50"], deterministic=False)["mean"]
     return r

@@ -33,7 +33,11 @@ from .stats import sample_std
 from .utils import torch_threads
 from .valuedice import ValueDiceConfig, valuedice
 
-METHODS = ("milo", "milo_no_penalty", "bc_expert", "bc_offline_expert", "valuedice", "rl", "rl_no_penalty")
+IMITATION_METHODS = ("milo", "milo_no_penalty", "bc_expert", "bc_offline_expert", "valuedice")
+"""MILO and the imitation baselines (the paper's Figure 2 and Table 3)."""
+RL_METHODS = ("rl", "rl_no_penalty")
+"""Offline RL with the known cost, with and without the penalty (chapter "Offline RL")."""
+METHODS = IMITATION_METHODS + RL_METHODS
 LOOP_METHODS = ("milo", "milo_no_penalty", "rl", "rl_no_penalty")
 """The methods that run the MILO loop in the seed's fitted ensemble: imitation (the MMD cost) and
 offline RL (the task's known cost, paper "Specialization to offline RL"), each with and without b."""
@@ -317,7 +321,7 @@ def penalty_weight(task: str, cfg: ReproConfig, method: str = "milo") -> float:
 
 def is_rl(method: str) -> bool:
     """Offline RL with the known cost (rather than imitation)."""
-    return method in ("rl", "rl_no_penalty")
+    return method in RL_METHODS
 
 
 def check_loop_method(method: str) -> None:

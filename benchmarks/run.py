@@ -20,14 +20,12 @@ import time
 import torch
 from torch import nn
 
-from milo_lite.milo import Milo, MiloConfig
-from milo_lite.models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, holdout_mse,
-                              MasterWeightAdamW, ensemble_optimizer, fast_bf16_cpu, make_optimizer,
-                              resolve_precision,
-                              train_step)
-from milo_lite.npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
-from milo_lite.penalties import EnsembleDiscrepancy
-from milo_lite.rollouts import ModelEnv, rollout
+from milo_lite.engine.milo import Milo, MiloConfig
+from milo_lite.models.ensemble import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, holdout_mse, train_step)
+from milo_lite.models.precision import (MasterWeightAdamW, ensemble_optimizer, fast_bf16_cpu, make_optimizer, resolve_precision)
+from milo_lite.engine.npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
+from milo_lite.engine.penalties import EnsembleDiscrepancy
+from milo_lite.engine.rollouts import ModelEnv, rollout
 from milo_lite.utils import command_line, versions
 from milo_lite.io import write_json_atomic
 

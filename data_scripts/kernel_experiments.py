@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from milo_lite import kernel_experiments as ke
+from milo_lite.experiments import kernel as ke
 from milo_lite import seed_everything
 from milo_lite.presets import PRESETS, get_preset
 from milo_lite.utils import command_line, versions

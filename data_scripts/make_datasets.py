@@ -22,8 +22,8 @@ from pathlib import Path
 
 import torch
 
-from milo_lite import mujoco_data
-from milo_lite.envs import TASKS
+from milo_lite.data import mujoco as mujoco_data
+from milo_lite.envs.mujoco import TASKS
 from milo_lite.presets import PRESETS, get_preset
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -22,11 +22,11 @@ from dataclasses import replace
 from pathlib import Path
 
 
-from milo_lite import mmd
-from milo_lite import mujoco_experiments as mx
-from milo_lite.bc import BCConfig
-from milo_lite.npg import ValueFunction
-from milo_lite.rollouts import clip_action
+from milo_lite.engine import mmd
+from milo_lite.experiments import mujoco as mx
+from milo_lite.engine.bc import BCConfig
+from milo_lite.engine.npg import ValueFunction
+from milo_lite.engine.rollouts import clip_action
 from milo_lite.utils import command_line, versions
 from milo_lite.io import write_json_atomic
 from reproduce import add_result_arguments, load_result_run  # noqa: E402  (this folder)

@@ -17,10 +17,9 @@ from pathlib import Path
 import torch
 
 from milo_lite import seed_everything
-from milo_lite.datasets import save_dataset
-from milo_lite.pendulum import TASKS, Pendulum
-from milo_lite.pendulum_data import (evaluate_policy, load_policies, make_datasets, new_policy,
-                                     save_policy, train_expert)
+from milo_lite.data.datasets import save_dataset
+from milo_lite.envs.pendulum import TASKS, Pendulum
+from milo_lite.data.pendulum import (evaluate_policy, load_policies, make_datasets, new_policy, save_policy, train_expert)
 from milo_lite.presets import PRESETS, get_preset
 from milo_lite.utils import command_line, versions
 from milo_lite.io import write_json_atomic

@@ -3,7 +3,7 @@ misspecified KNR (chapter "Offline RL", the continuous case), and one JSON resul
 
     python data_scripts/pendulum_offline_rl.py --preset cpu --out results/offline_rl/pendulum_cpu.json
 
-The data, seeds, models and loop are the GP chapter's (``kernel_experiments``), so MILO's and BC's
+The data, seeds, models and loop are the GP chapter's (``milo_lite.experiments.kernel``), so MILO's and BC's
 numbers of the same preset (results/kernel/<preset>.json, section gp) sit beside these.  Each
 finished seed is saved to ``OUT.partial.json``; a rerun with the same arguments continues after it.
 Progress lines go to ``OUT.log.jsonl``.  The file records the command, preset, seeds, configuration,
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import torch
 
-from milo_lite import kernel_experiments as ke
+from milo_lite.experiments import kernel as ke
 from milo_lite import seed_everything
 from milo_lite.io import ResumableRun
 from milo_lite.presets import PRESETS, get_preset

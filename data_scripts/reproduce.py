@@ -8,7 +8,7 @@
 real-simulator return mean/std over the evaluation episodes, model MMD, mean penalty, wall
 time), the final score of the LAST iterate (raw and normalised), config, preset, command,
 versions; the final policy beside it as <method>_seed<K>.policy.pt (a state dict, loaded with
-weights_only=True by mujoco_experiments.load_result_policy). Checkpoints live in results/<task>/scratch/ (not committed): a killed run resumes.
+weights_only=True by milo_lite.experiments.mujoco.load_result_policy). Checkpoints live in results/<task>/scratch/ (not committed): a killed run resumes.
 Variants (`--offline LEVEL`, `--n-expert N`, `--expert-trajectories N`, `--max-kl X`, `--lambda-penalty X`,
 `--reset-starts X`, `--ensemble-epochs N`, `--iterations N`, `--samples-per-iter N`, `--clip-actions`,
 `--state-norm expert`, `--rff uniform`) go to a subfolder results/<task>/<preset>/<variant>/
@@ -31,8 +31,8 @@ import numpy as np
 import torch
 
 from milo_lite import seed_everything
-from milo_lite import mujoco_experiments as mx
-from milo_lite.envs import get_task
+from milo_lite.experiments import mujoco as mx
+from milo_lite.envs.mujoco import get_task
 from milo_lite.presets import PRESETS, get_preset
 from milo_lite.utils import command_line, versions
 from milo_lite.checks import integer

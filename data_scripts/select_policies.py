@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 
 
-from milo_lite.data_policies import DataPolicy, SquashedGaussianMLP
-from milo_lite.envs import action_bounds, get_task
-from milo_lite.mujoco_data import collect
+from milo_lite.data.policies import DataPolicy, SquashedGaussianMLP
+from milo_lite.envs.mujoco import action_bounds, get_task
+from milo_lite.data.mujoco import collect
 from milo_lite.utils import command_line, versions
 from milo_lite.io import read_json, write_json_atomic
 

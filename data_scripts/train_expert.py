@@ -26,9 +26,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from milo_lite import envs
-from milo_lite.data_policies import SquashedGaussianMLP
-from milo_lite.models import EnsembleLinear
+from milo_lite.envs import mujoco as envs
+from milo_lite.data.policies import SquashedGaussianMLP
+from milo_lite.models.ensemble import EnsembleLinear
 from milo_lite.utils import command_line, seed_everything, versions
 from milo_lite.io import atomic_torch_save, load_torch, save_npz_atomic, write_json_atomic
 

@@ -69,7 +69,7 @@ def cpu_info() -> dict:
             "features": sorted(flags & {"avx2", "fma", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16"})}
     try:
         import torch
-        from .models import fast_bf16_cpu
+        from .models.precision import fast_bf16_cpu
         info["torch_capability"] = torch.backends.cpu.get_cpu_capability()
         info["fast_bf16"] = fast_bf16_cpu()
     except ImportError:

@@ -42,8 +42,8 @@ def make_fake_task_data(root, task="Hopper", offline_size=300, expert_episodes=3
 
     import torch
 
-    from milo_lite.data_policies import SquashedGaussianMLP
-    from milo_lite.envs import get_task
+    from milo_lite.data.policies import SquashedGaussianMLP
+    from milo_lite.envs.mujoco import get_task
 
     spec = get_task(task)
     repo = Path(__file__).resolve().parents[1]

@@ -7,15 +7,14 @@ import numpy as np
 import pytest
 import torch
 
-from milo_lite import mmd
-from milo_lite.bc import BCConfig, behaviour_cloning
-from milo_lite.milo import Milo, MiloConfig
-from milo_lite.models import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble
-from milo_lite.npg import (GaussianPolicy, NPGConfig, PGConfig, ValueFunction, conjugate_gradient, gae,
-                           npg_step)
-from milo_lite.pendulum import Pendulum, PendulumFeatures
-from milo_lite.penalties import EnsembleDiscrepancy, max_pairwise_discrepancy
-from milo_lite.rollouts import ModelEnv, rollout
+from milo_lite.engine import mmd
+from milo_lite.engine.bc import BCConfig, behaviour_cloning
+from milo_lite.engine.milo import Milo, MiloConfig
+from milo_lite.models.ensemble import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble
+from milo_lite.engine.npg import (GaussianPolicy, NPGConfig, PGConfig, ValueFunction, conjugate_gradient, gae, npg_step)
+from milo_lite.envs.pendulum import Pendulum, PendulumFeatures
+from milo_lite.engine.penalties import EnsembleDiscrepancy, max_pairwise_discrepancy
+from milo_lite.engine.rollouts import ModelEnv, rollout
 
 
 def toy_transitions(n=400, seed=0):
@@ -43,7 +42,7 @@ def test_best_snapshot_is_a_copy_not_an_alias():
     ens = DynamicsEnsemble(3, 1, 2, hidden=(16,))
     rep = fit_ensemble(ens, s, a, s2, EnsembleFitConfig(epochs=40, batch_size=32, lr=3e-2, patience=3))
     # the restored weights give exactly the best holdout error recorded, not the last epoch's
-    from milo_lite.models import holdout_mse
+    from milo_lite.models.ensemble import holdout_mse
     n_hold = round(0.1 * len(s))
     hold = torch.randperm(len(s), generator=torch.Generator().manual_seed(0))[:n_hold]
     got = holdout_mse(ens, s[hold], a[hold], s2[hold])
@@ -55,7 +54,7 @@ def test_best_snapshot_is_a_copy_not_an_alias():
 def test_master_weight_update_is_torch_adamw():
     """adamw_update (eager and compiled) against torch.optim.AdamW: a tensor with a bfloat16 gradient
     and working copy, and one with a float32 gradient and none (the output layer), in one call."""
-    from milo_lite.models import adamw_update, _fused_update
+    from milo_lite.models.precision import adamw_update, _fused_update
     g = torch.Generator().manual_seed(0)
     w0, u0 = torch.randn(3000, generator=g), torch.randn(500, generator=g)
     ref, ref_out = torch.nn.Parameter(w0.clone()), torch.nn.Parameter(u0.clone())
@@ -82,7 +81,8 @@ def test_master_weight_update_is_torch_adamw():
 @pytest.mark.parametrize("members", [1, 3])
 def test_master_weight_training_matches_autocast_training(members):
     """Working copies + master weights compute what autocast + torch's fused AdamW compute."""
-    from milo_lite.models import MasterWeightAdamW, make_optimizer, train_step
+    from milo_lite.models.precision import MasterWeightAdamW, make_optimizer
+    from milo_lite.models.ensemble import train_step
     x = torch.randn(members, 64, 4, generator=torch.Generator().manual_seed(1))
     y = torch.randn(members, 64, 3, generator=torch.Generator().manual_seed(2))
     active = torch.ones(members, dtype=torch.bool)
@@ -100,25 +100,25 @@ def test_master_weight_training_matches_autocast_training(members):
 
 def test_a_failing_compile_falls_back_to_autocast(monkeypatch):
     """Where torch.compile cannot run, 'auto' keeps autocast + fused AdamW and 'on' runs the update eagerly."""
-    import milo_lite.models as models
+    from milo_lite.models import precision
 
     def no_compiler(fn, **kw):
         def fail(*args):
             raise RuntimeError("no C++ compiler")
         return fail
-    monkeypatch.setattr(models, "_FUSED_UPDATE", [])
+    monkeypatch.setattr(precision, "_FUSED_UPDATE", [])
     monkeypatch.setattr(torch, "compile", no_compiler)
     monkeypatch.setenv("MILO_BF16", "native")   # the fallback concerns native bf16 (emulated bf16 never compiles)
     big = DynamicsEnsemble(3, 1, 4, hidden=(1024, 1024))
     with pytest.warns(UserWarning, match="no C\\+\\+ compiler"):
-        assert not models.use_master_weights("auto", big, torch.bfloat16)
-    assert models.use_master_weights("on", big, torch.bfloat16)
-    assert models.MasterWeightAdamW(big, 1e-3).update is models.adamw_update
+        assert not precision.use_master_weights("auto", big, torch.bfloat16)
+    assert precision.use_master_weights("on", big, torch.bfloat16)
+    assert precision.MasterWeightAdamW(big, 1e-3).update is precision.adamw_update
 
 
 def test_master_weight_setting():
-    from milo_lite.models import (MasterWeightAdamW, _fused_update, bf16_emulated, holdout_mse, train_step,
-                                  use_master_weights)
+    from milo_lite.models.precision import (MasterWeightAdamW, _fused_update, bf16_emulated, use_master_weights)
+    from milo_lite.models.ensemble import holdout_mse, train_step
     small, big = DynamicsEnsemble(3, 1, 2, hidden=(16, 16)), DynamicsEnsemble(3, 1, 4, hidden=(1024, 1024))
     assert not use_master_weights("auto", small, torch.bfloat16)
     assert use_master_weights("auto", big, torch.bfloat16) == (   # the paper's size; emulated bf16 has no copies
@@ -247,7 +247,7 @@ def test_trpo_step_respects_the_kl_bound():
 
 @pytest.mark.slow
 def test_npg_on_true_pendulum_is_within_10_percent_of_cem_planner():
-    from milo_lite.npg import policy_update
+    from milo_lite.engine.npg import policy_update
     from planners import cem_mpc_returns   # the reference planner lives with the tests
     g = torch.Generator().manual_seed(0)
     env = Pendulum()
@@ -294,7 +294,7 @@ def test_min_samples_rolls_out_until_the_step_budget():
     assert not filled.mask[:8, T:].any()                  # the first batch's rows, padded
     # concat: the longer batch first, so the shorter one is padded; its rows keep their values and
     # every padded entry, of every field, is zero
-    from milo_lite.rollouts import concat
+    from milo_lite.engine.rollouts import concat
     assert filled.mask.shape[1] > T
     both = concat([filled, one])
     n_f = len(filled.mask)
@@ -334,7 +334,7 @@ def test_diverging_model_states_never_reach_the_policy_update():
         def terminated(self, s):
             return ~torch.isfinite(s).all(dim=-1)
 
-    from milo_lite.npg import policy_update
+    from milo_lite.engine.npg import policy_update
     b = rollout(Exploding(), lambda s: torch.zeros(len(s), 1), torch.ones(3, 3))
     assert torch.isfinite(b.s).all() and torch.isfinite(b.s_next).all()
     assert b.mask[0].tolist() == [1, 0, 0, 0, 0, 0] and b.done[0, 0] == 1
@@ -429,8 +429,8 @@ def test_pendulum_is_exactly_a_knr():
 
 def test_datasets_are_deterministic_and_validated(tmp_path):
     import numpy as np
-    from milo_lite.datasets import load_dataset, save_dataset
-    from milo_lite.pendulum_data import make_datasets, new_policy
+    from milo_lite.data.datasets import load_dataset, save_dataset
+    from milo_lite.data.pendulum import make_datasets, new_policy
     env = Pendulum()
     e, b = new_policy(torch.Generator().manual_seed(0)), new_policy(torch.Generator().manual_seed(1))
     d1 = make_datasets(env, e, b, 500, n_expert_trajectories=3, seed=4)
@@ -480,7 +480,7 @@ def test_a_killed_run_resumes_to_the_uninterrupted_result(tmp_path):
 
 
 def test_ensemble_save_load_roundtrip(tmp_path):
-    from milo_lite.models import load_ensemble, save_ensemble
+    from milo_lite.models.ensemble import load_ensemble, save_ensemble
     s, a, s2 = toy_transitions()
     ens = DynamicsEnsemble(3, 1, 2, hidden=(16,), member_seeds=[3, 4])
     fit_ensemble(ens, s, a, s2, EnsembleFitConfig(epochs=2, lr=1e-3))
@@ -501,35 +501,35 @@ def test_quantile_bandwidth_matches_all_pairs():
 
 def test_precision_follows_milo_precision_and_the_cpu(monkeypatch):
     """MILO_PRECISION overrides the hardware's choice; a CPU without AMX never defaults to bf16."""
-    from milo_lite import models
+    from milo_lite.models import precision
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True, raising=False)
     monkeypatch.delenv("ONEDNN_MAX_CPU_ISA", raising=False)
     monkeypatch.delenv("MILO_PRECISION", raising=False)
-    assert models.default_precision("cpu") == torch.bfloat16
+    assert precision.default_precision("cpu") == torch.bfloat16
     monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "AVX2")            # oneDNN held below AMX: bf16 is slow
-    assert models.default_precision("cpu") == torch.float32
+    assert precision.default_precision("cpu") == torch.float32
     monkeypatch.setenv("MILO_BF16", "native")                   # native bf16 there: warned
     with pytest.warns(RuntimeWarning, match="without AMX"):
-        assert models.resolve_precision("bfloat16", "cpu") == torch.bfloat16
+        assert precision.resolve_precision("bfloat16", "cpu") == torch.bfloat16
     monkeypatch.delenv("MILO_BF16")                             # emulated: float32 speed, no warning
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert models.resolve_precision("bfloat16", "cpu") == torch.bfloat16
+        assert precision.resolve_precision("bfloat16", "cpu") == torch.bfloat16
     monkeypatch.delenv("ONEDNN_MAX_CPU_ISA")
     monkeypatch.setenv("MILO_PRECISION", "float32")
-    assert models.default_precision("cpu") == models.resolve_precision("auto", "cpu") == torch.float32
+    assert precision.default_precision("cpu") == precision.resolve_precision("auto", "cpu") == torch.float32
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
     monkeypatch.setenv("MILO_PRECISION", "bfloat16")
-    assert models.default_precision("cpu") == torch.bfloat16
+    assert precision.default_precision("cpu") == torch.bfloat16
     monkeypatch.delenv("MILO_PRECISION")
-    assert models.default_precision("cpu") == torch.float32
+    assert precision.default_precision("cpu") == torch.float32
     monkeypatch.setenv("ONEDNN_MAX_CPU_ISA", "DEFAULT")         # oneDNN's own name for no limit
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: True, raising=False)
-    assert models.default_precision("cpu") == torch.bfloat16 and models.fast_bf16_cpu()
+    assert precision.default_precision("cpu") == torch.bfloat16 and precision.fast_bf16_cpu()
     monkeypatch.delenv("ONEDNN_MAX_CPU_ISA")
     monkeypatch.setenv("MILO_PRECISION", "fp16")
     with pytest.raises(ValueError, match="MILO_PRECISION must be"):
-        models.default_precision("cpu")
+        precision.default_precision("cpu")
 
 
 def _bf16_reference(model, x):
@@ -545,16 +545,16 @@ def test_bf16_emulation_is_bf16_operands_float32_sums_one_rounding(monkeypatch):
     """MILO_BF16 picks native or emulated bf16 layers; the emulated hidden activations equal a float64
     computation from bf16-rounded operands, rounded once per layer, up to one bf16 ulp where the
     float32 sum's order flips a rounding; on an AMX CPU they match native bf16 the same way."""
-    from milo_lite import models
+    from milo_lite.models import precision
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
     monkeypatch.delenv("MILO_BF16", raising=False)
-    assert models.bf16_emulated("cpu") and models.precision_name(torch.bfloat16, "cpu") == "bfloat16_emulated"
-    assert not models.bf16_emulated("cuda") and models.precision_name(torch.float32, "cpu") == "float32"
+    assert precision.bf16_emulated("cpu") and precision.precision_name(torch.bfloat16, "cpu") == "bfloat16_emulated"
+    assert not precision.bf16_emulated("cuda") and precision.precision_name(torch.float32, "cpu") == "float32"
     monkeypatch.setenv("MILO_BF16", "native")
-    assert not models.bf16_emulated("cpu") and models.precision_name(torch.bfloat16, "cpu") == "bfloat16"
+    assert not precision.bf16_emulated("cpu") and precision.precision_name(torch.bfloat16, "cpu") == "bfloat16"
     monkeypatch.setenv("MILO_BF16", "sometimes")
     with pytest.raises(ValueError, match="MILO_BF16 must be"):
-        models.bf16_emulated("cpu")
+        precision.bf16_emulated("cpu")
     monkeypatch.undo()
     model = DynamicsEnsemble(11, 3, 3, hidden=(256, 256), member_seeds=[5, 6, 7])
     x = torch.randn(3, 200, 14, generator=torch.Generator().manual_seed(0))
@@ -565,7 +565,7 @@ def test_bf16_emulation_is_bf16_operands_float32_sums_one_rounding(monkeypatch):
     assert ((emulated - ref).abs() <= 2.0 ** -7 * ref.abs()).all()     # one bf16 ulp is <= 2^-7 of the value
     assert (emulated != model.hidden_features(x).double()).any()         # not float32 after all
     assert torch.equal(model(x, torch.bfloat16), model.layers[-1](emulated.float()))
-    if models.fast_bf16_cpu():              # the native arithmetic it stands in for
+    if precision.fast_bf16_cpu():              # the native arithmetic it stands in for
         monkeypatch.setenv("MILO_BF16", "native")
         native = model.hidden_features(x, torch.bfloat16).double()
         assert (native == emulated).double().mean() > 0.999
@@ -574,8 +574,8 @@ def test_bf16_emulation_is_bf16_operands_float32_sums_one_rounding(monkeypatch):
 
 def test_bf16_emulated_training_follows_native_bf16(monkeypatch):
     """One emulated bf16 fit ends where the native one does (AMX machines), while float32 differs more."""
-    from milo_lite import models
-    if not models.fast_bf16_cpu():
+    from milo_lite.models import precision
+    if not precision.fast_bf16_cpu():
         pytest.skip("needs native fast bf16 (AMX) to compare with")
     s, a, s2 = toy_transitions()
     fits = {}

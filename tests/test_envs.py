@@ -1,11 +1,11 @@
-"""The MILO MuJoCo tasks (milo_lite.envs): dims, the reset displacement fix, torch reward and
+"""The MILO MuJoCo tasks (milo_lite.envs.mujoco): dims, the reset displacement fix, torch reward and
 termination against the simulator wrapper, seeding, gymnasium registration, errors, rendering."""
 import numpy as np
 import pytest
 import torch
 
 # skips (the reason names MUJOCO_GL) where mujoco cannot load
-envs = pytest.importorskip("milo_lite.envs", exc_type=ImportError)
+envs = pytest.importorskip("milo_lite.envs.mujoco", exc_type=ImportError)
 import gymnasium as gym
 import mujoco
 

@@ -70,7 +70,7 @@ def test_load_torch_refuses_empty_truncated_random_and_pickled_objects(tmp_path)
 
 
 def test_load_state_checked_names_shapes_and_nan(tmp_path):
-    from milo_lite.npg import GaussianPolicy
+    from milo_lite.engine.npg import GaussianPolicy
     hopper, walker = GaussianPolicy(11, 3, (8,)), GaussianPolicy(17, 6, (8,))
     with pytest.raises(FileCheckError, match=r"does not fit.*\(8, 17\) \(expected \(8, 11\)\)") as e:
         mio.load_state_checked(hopper, walker.state_dict(), tmp_path / "w.pt", "final policy")
@@ -167,7 +167,7 @@ def _small_milo(out, iterations):
 
 def test_a_kill_between_checkpoint_and_history_resumes_to_the_uninterrupted_run(tmp_path, monkeypatch):
     """The curve travels inside checkpoint.pt: a kill before history.json is rewritten loses nothing."""
-    from milo_lite import milo as milo_mod
+    from milo_lite.engine import milo as milo_mod
     full = _small_milo(None, 6)
     full.run()
     m = _small_milo(tmp_path / "run", 6)
@@ -220,12 +220,12 @@ def test_a_damaged_checkpoint_is_refused_with_its_name(tmp_path):
 # ---- ensembles and their cache -----------------------------------------------------------------
 
 def _tiny_ensemble():
-    from milo_lite.models import DynamicsEnsemble
+    from milo_lite.models.ensemble import DynamicsEnsemble
     return DynamicsEnsemble(3, 1, 2, hidden=(8,), member_seeds=[1, 2])
 
 
 def test_ensemble_files_are_checked(tmp_path):
-    from milo_lite.models import load_ensemble, save_ensemble
+    from milo_lite.models.ensemble import load_ensemble, save_ensemble
     p = tmp_path / "ens.pt"
     save_ensemble(_tiny_ensemble(), p)
     state = torch.load(p, weights_only=True)
@@ -248,7 +248,7 @@ def test_ensemble_files_are_checked(tmp_path):
 def test_save_ensemble_writes_the_architecture_before_the_weights(tmp_path, monkeypatch):
     """A kill after the JSON, before the weights: no .pt, so the entry counts as absent."""
     from milo_lite import io as io_mod
-    from milo_lite.models import save_ensemble
+    from milo_lite.models.ensemble import save_ensemble
 
     def killed(obj, path):
         raise KeyboardInterrupt("killed")
@@ -261,7 +261,7 @@ def test_save_ensemble_writes_the_architecture_before_the_weights(tmp_path, monk
 
 @pytest.mark.parametrize("damage", ["no_fit_json", "no_json", "truncated_pt", "fit_json_other_key"])
 def test_a_damaged_cache_entry_is_refitted_to_the_same_model(fake_hopper_data, tmp_path, damage):
-    from milo_lite import mujoco_experiments as mx
+    from milo_lite.experiments import mujoco as mx
     cfg = mx.config_for("Hopper", "smoke")
     cache = tmp_path / "cache"
     first = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, cache_dir=cache)
@@ -284,7 +284,7 @@ def test_a_damaged_cache_entry_is_refitted_to_the_same_model(fake_hopper_data, t
 
 
 def test_too_many_expert_trajectories_name_the_pool(fake_hopper_data):
-    from milo_lite import mujoco_experiments as mx
+    from milo_lite.experiments import mujoco as mx
     cfg, _ = mx.variant_config("Hopper", "smoke", expert_trajectories=50)
     with pytest.raises(ValueError, match="expert_trajectories is 50.*holds 3 episodes"):
         mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False)
@@ -294,8 +294,8 @@ def test_too_many_expert_trajectories_name_the_pool(fake_hopper_data):
 
 @pytest.fixture
 def dataset(tmp_path):
-    from milo_lite import mujoco_data as md
-    from milo_lite.envs import get_task
+    from milo_lite.data import mujoco as md
+    from milo_lite.envs.mujoco import get_task
     spec = get_task("Hopper")
     d = {"s": np.zeros((4, spec.obs_dim), np.float32), "a": np.zeros((4, spec.act_dim), np.float32),
          "r": np.ones(4, np.float32), "terminated": np.array([0, 0, 0, 1], bool), "truncated": np.zeros(4, bool)}
@@ -306,7 +306,7 @@ def dataset(tmp_path):
 
 
 def test_a_dataset_needs_its_sidecar_and_digests(dataset):
-    from milo_lite import mujoco_data as md
+    from milo_lite.data import mujoco as md
     path, _ = dataset
     side = path.with_suffix(".json")
     meta = json.loads(side.read_text())
@@ -326,7 +326,7 @@ def test_a_dataset_needs_its_sidecar_and_digests(dataset):
 
 
 def test_actions_outside_the_box_are_refused(dataset, tmp_path):
-    from milo_lite import mujoco_data as md
+    from milo_lite.data import mujoco as md
     _, d = dataset
     bad = dict(d, a=d["a"].copy())
     bad["a"][2, 1] = 1e6
@@ -336,7 +336,7 @@ def test_actions_outside_the_box_are_refused(dataset, tmp_path):
 
 
 def test_make_datasets_refuses_bad_sizes_at_once(fake_hopper_data):
-    from milo_lite import mujoco_data as md
+    from milo_lite.data import mujoco as md
     for kw, match in (({"offline_size": 0}, "offline_size"), ({"offline_size": 10**12}, "offline_size"),
                       ({"expert_episodes": 0}, "expert_episodes"), ({"seed": -1}, "seed")):
         with pytest.raises(ValueError, match=match):
@@ -346,7 +346,7 @@ def test_make_datasets_refuses_bad_sizes_at_once(fake_hopper_data):
 @pytest.mark.parametrize("damage", [b"\xff\xfe", b"[1]", b'{"task": 3'])
 def test_make_datasets_regenerates_over_a_damaged_sidecar(fake_hopper_data, tmp_path, damage):
     import shutil
-    from milo_lite import mujoco_data as md
+    from milo_lite.data import mujoco as md
     data = tmp_path / "data"
     shutil.copytree(fake_hopper_data, data)
     files = sorted((data / "Hopper" / "smoke").glob("*.npz"))
@@ -361,7 +361,7 @@ def test_make_datasets_regenerates_over_a_damaged_sidecar(fake_hopper_data, tmp_
 
 def test_minari_export_validates_and_the_round_trip_keeps_every_row(dataset, tmp_path, monkeypatch):
     pytest.importorskip("minari")
-    from milo_lite import mujoco_data as md
+    from milo_lite.data import mujoco as md
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     _, d = dataset
     nan = dict(d, r=d["r"].copy())
@@ -384,7 +384,7 @@ def test_minari_export_validates_and_the_round_trip_keeps_every_row(dataset, tmp
 # ---- policies ----------------------------------------------------------------------------------
 
 def _policy_npz(path, **changes):
-    from milo_lite.data_policies import SquashedGaussianMLP
+    from milo_lite.data.policies import SquashedGaussianMLP
     net = SquashedGaussianMLP(11, 3, (8, 8))
     net.save_npz(path)
     with np.load(path, allow_pickle=False) as z:
@@ -403,7 +403,7 @@ def _policy_npz(path, **changes):
     ({"shape": np.array([11, 3, 10**6, 10**6])}, "out of range"),
 ])
 def test_a_bad_policy_file_is_refused_before_it_acts(tmp_path, change, match):
-    from milo_lite.data_policies import SquashedGaussianMLP
+    from milo_lite.data.policies import SquashedGaussianMLP
     p = tmp_path / "pol.npz"
     _policy_npz(p, **change)
     with pytest.raises(ValueError, match=match) as e:
@@ -412,7 +412,7 @@ def test_a_bad_policy_file_is_refused_before_it_acts(tmp_path, change, match):
 
 
 def test_policies_json_fields_are_checked(tmp_path):
-    from milo_lite.data_policies import load_policies
+    from milo_lite.data.policies import load_policies
     good = {"policies": {n: {"act": "sample", "return_mean": 1.0, "file": f"policies/{n}.npz"}
                          for n in ("expert", "behaviour_50", "behaviour_25")}}
     good["policies"]["random"] = {"act": "uniform", "return_mean": -3.0}
@@ -472,7 +472,7 @@ def test_summary_of_an_empty_folder_is_an_error(tmp_path):
 
 
 def test_result_files_are_checked(tmp_path):
-    from milo_lite import mujoco_experiments as mx
+    from milo_lite.experiments import mujoco as mx
     committed = ROOT / "results" / "Hopper" / "cpu" / "milo_seed0.json"
     res = json.loads(committed.read_text())
     p = tmp_path / "milo_seed0.json"
@@ -491,7 +491,7 @@ def test_result_files_are_checked(tmp_path):
 
 
 def test_every_committed_result_passes_the_checked_reader():
-    from milo_lite import mujoco_experiments as mx
+    from milo_lite.experiments import mujoco as mx
     files = [f for f in (ROOT / "results").rglob("*_seed*.json") if "diagnostics" not in f.parts]
     assert len(files) > 100
     for f in files:
@@ -511,7 +511,7 @@ def test_numpy_scalars_in_the_curve_survive_the_checkpoint(tmp_path):
 def test_a_policy_file_without_a_normaliser_acts_as_saved(tmp_path):
     """Files of the first format hold no obs_* entries: they load as the identity normaliser (obs_clip
     inf), and act exactly as the network that was saved (a regression: the default once aliased the buffer)."""
-    from milo_lite.data_policies import SquashedGaussianMLP
+    from milo_lite.data.policies import SquashedGaussianMLP
     net = SquashedGaussianMLP(11, 3, (8, 8))
     with torch.no_grad():
         net.head.bias += 3.0                   # actions near the box's edge: a wrong clip would show

@@ -3,7 +3,7 @@ import json
 
 import pytest
 
-from milo_lite import kernel_experiments as ke
+from milo_lite.experiments import kernel as ke
 
 TINY = ke.KernelConfig(seeds=[0], iterations=2, eval_every=1, eval_episodes=3, n_o_grid=[250, 500],
                        calibration_draws=2, n_e_grid=[50], behaviour_grid=["random"], sweep_seeds=[0],
@@ -67,7 +67,7 @@ def test_read_results_recomputes_every_seed_std_as_the_sample_std(tmp_path):
     sample std from the stored per-seed values, everywhere in the tree, and leaves the rest alone."""
     import json
     import numpy as np
-    from milo_lite import kernel_experiments as ke
+    from milo_lite.experiments import kernel as ke
     v = [1.0, 2.0, 4.0, 8.0]
     old = {"mean": float(np.mean(v)), "std": float(np.std(v)), "values": v}
     p = tmp_path / "cpu.json"

@@ -6,14 +6,12 @@ import pytest
 import torch
 from scipy import integrate, stats
 
-from milo_lite.coverage import (calibration_violations, gaussian_l1, relative_condition_number,
-                                second_moment)
-from milo_lite.gp import (GPModel, Kernel, RFFGP, beta_theory, effective_dimension, fit_hyperparameters,
-                          nystrom_eigenvalues)
-from milo_lite.knr import KNRModel
-from milo_lite.milo import Milo, MiloConfig
-from milo_lite.npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
-from milo_lite.pendulum import TASKS, Pendulum
+from milo_lite.models.coverage import (calibration_violations, gaussian_l1, relative_condition_number, second_moment)
+from milo_lite.models.gp import (GPModel, Kernel, RFFGP, beta_theory, effective_dimension, fit_hyperparameters, nystrom_eigenvalues)
+from milo_lite.models.knr import KNRModel
+from milo_lite.engine.milo import Milo, MiloConfig
+from milo_lite.engine.npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
+from milo_lite.envs.pendulum import TASKS, Pendulum
 
 
 def identity_features(s, a):

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-envs = pytest.importorskip("milo_lite.envs", exc_type=ImportError)
-from milo_lite import mujoco_data as md  # noqa: E402
-from milo_lite.data_policies import DataPolicy, SquashedGaussianMLP, load_policies, load_policy  # noqa: E402
+envs = pytest.importorskip("milo_lite.envs.mujoco", exc_type=ImportError)
+from milo_lite.data import mujoco as md  # noqa: E402
+from milo_lite.data.policies import DataPolicy, SquashedGaussianMLP, load_policies, load_policy  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 NAMES = list(envs.TASKS)
@@ -249,7 +249,7 @@ def test_torch_reward_and_termination_on_every_policy_level(task):
 
 
 def test_coverage_mmd_matches_the_exact_kernel_mmd():
-    from milo_lite.mmd import quantile_bandwidth, rbf_kernel
+    from milo_lite.engine.mmd import quantile_bandwidth, rbf_kernel
     g = np.random.default_rng(0)
     off = g.normal(size=(600, 4))
     exp_ = g.normal(size=(400, 4)) + np.array([1.0, 0, 0, 0])

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 import torch
 
-pytest.importorskip("milo_lite.envs", exc_type=ImportError)
-from milo_lite import envs  # noqa: E402
-from milo_lite import mujoco_experiments as mx  # noqa: E402
-from milo_lite.models import DynamicsEnsemble  # noqa: E402
-from milo_lite.npg import ValueFunction  # noqa: E402
-from milo_lite.valuedice import log_mixture_mean_exp  # noqa: E402
+pytest.importorskip("milo_lite.envs.mujoco", exc_type=ImportError)
+from milo_lite.envs import mujoco as envs  # noqa: E402
+from milo_lite.experiments import mujoco as mx  # noqa: E402
+from milo_lite.models.ensemble import DynamicsEnsemble  # noqa: E402
+from milo_lite.engine.npg import ValueFunction  # noqa: E402
+from milo_lite.baselines.valuedice import log_mixture_mean_exp  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -152,7 +152,7 @@ def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
                     "--no-progress", "--threads", "1", "--offline", "random", "--expert-trajectories", "1"],
                    cwd=ROOT, check=True, capture_output=True)
     r = json.loads((res / "Hopper" / "smoke" / "offline_random_expert_traj1" / "bc_offline_expert_seed0.json").read_text())
-    from milo_lite import mujoco_data
+    from milo_lite.data import mujoco as mujoco_data
     pool = mujoco_data.load(fake_hopper_data / "Hopper" / "smoke" / "expert_pool", "Hopper")
     lengths = [e.stop - e.start for e in mujoco_data.episodes(pool)]
     assert r["offline"] == "random" and r["n_offline"] == 300 and r["n_expert_pairs"] in lengths
@@ -215,8 +215,8 @@ def test_late_half_fall_rate_and_paired_difference_by_hand():
 def test_valuedice_imitates_on_a_static_task():
     """s' = s: the occupancy is the state distribution times pi, so ValueDICE must recover the
     expert's action rule (a wrong sign anywhere in the saddle point would not)."""
-    from milo_lite.npg import GaussianPolicy
-    from milo_lite.valuedice import ValueDiceConfig, valuedice
+    from milo_lite.engine.npg import GaussianPolicy
+    from milo_lite.baselines.valuedice import ValueDiceConfig, valuedice
     g = torch.Generator().manual_seed(0)
     s = torch.rand(2000, 2, generator=g) * 2 - 1
     rule = lambda x: 0.6 * x[:, :1] - 0.3   # noqa: E731
@@ -368,8 +368,8 @@ def test_model_exploitation_diagnostic_follows_the_simulator_and_each_member(fak
 
 
 def test_reset_starts_draw_from_the_offline_episodes_first_states(fake_hopper_data):
-    from milo_lite import mujoco_data
-    from milo_lite.milo import Milo, MiloConfig
+    from milo_lite.data import mujoco as mujoco_data
+    from milo_lite.engine.milo import Milo, MiloConfig
     cfg, v = mx.variant_config("Hopper", "smoke", reset_starts=0.8)
     assert v == "reset_starts0.8" and cfg.initial_start_fraction == 0.8
     with pytest.raises(ValueError, match="reset_starts"):
@@ -381,7 +381,7 @@ def test_reset_starts_draw_from_the_offline_episodes_first_states(fake_hopper_da
     assert np.allclose(firsts[:, 0], 0)             # a reset's displacement is zero
     mcfg = MiloConfig(iterations=1, rollouts_per_iter=50, horizon=5, initial_start_fraction=0.8, progress=False)
     m = Milo(prep["ensemble"], prep["offline"], prep["expert"], mx.new_policy("Hopper", cfg, 0),
-             __import__("milo_lite.npg", fromlist=["ValueFunction"]).ValueFunction(12, (8,)), mcfg,
+             __import__("milo_lite.engine.npg", fromlist=["ValueFunction"]).ValueFunction(12, (8,)), mcfg,
              initial_states=prep["offline"]["initial_s"])
     s0 = m.start_states(50).numpy()
     is_first = (s0[:, None, :] == firsts[None]).all(-1).any(1)
@@ -389,7 +389,7 @@ def test_reset_starts_draw_from_the_offline_episodes_first_states(fake_hopper_da
     assert is_expert[:10].all() and is_first[10:].all()       # 10 expert starts, then 40 resets
     with pytest.raises(ValueError, match="initial_states"):
         Milo(prep["ensemble"], prep["offline"], prep["expert"], mx.new_policy("Hopper", cfg, 0),
-             __import__("milo_lite.npg", fromlist=["ValueFunction"]).ValueFunction(12, (8,)), mcfg)
+             __import__("milo_lite.engine.npg", fromlist=["ValueFunction"]).ValueFunction(12, (8,)), mcfg)
 
 
 def test_loop_departure_variants():
@@ -453,7 +453,7 @@ def test_offline_rl_charges_the_simulators_reward_and_no_expert_data_reaches_its
     r_ref its 0.99 quantile; the loop's reward is -((1 - lambda) c + lambda b) with lambda 1/2, no BC
     term, every rollout starts at an offline state; and the expert pairs do not change the policy
     (imitation's do, so the comparison can fail)."""
-    from milo_lite import milo as milo_mod
+    from milo_lite.engine import milo as milo_mod
     cfg = replace(mx.config_for("Hopper", "smoke"), state_norm="expert", iterations=2)
     prep = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data)
     off = np.load(fake_hopper_data / "Hopper" / "smoke" / f"offline_{prep['offline_level']}.npz")

@@ -5,8 +5,8 @@ from dataclasses import replace
 import pytest
 import torch
 
-from milo_lite import kernel_experiments as ke
-from milo_lite import pendulum_experiments as pe
+from milo_lite.experiments import kernel as ke
+from milo_lite.experiments import pendulum as pe
 from milo_lite.parallel import map_jobs, per_seed
 
 

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from milo_lite import pendulum_experiments as pe
-from milo_lite.coverage import gaussian_l1
+from milo_lite.experiments import pendulum as pe
+from milo_lite.models.coverage import gaussian_l1
 
 
 @pytest.fixture(scope="module")

@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from milo_lite import kernel_experiments as ke
-from milo_lite.pendulum import Pendulum
+from milo_lite.experiments import kernel as ke
+from milo_lite.envs.pendulum import Pendulum
 
 TINY = ke.KernelConfig(seeds=[0, 1], iterations=2, eval_every=1, eval_episodes=3, gp_n_offline=150,
                        gp_hyper_points=60, rollouts_per_iter=8)

@@ -198,7 +198,7 @@ def test_chapter_times_times_every_code_cell_of_a_chapter(tmp_path):
 
 
 def test_the_diagrams_draw_what_their_captions_name():
-    from milo_lite import diagrams
+    from milo_lite.plots import diagrams
     texts = lambda fig: " ".join(t.get_text() for ax in fig.axes for t in ax.texts)
     pipe = texts(diagrams.pipeline())
     for word in ("offline data", "expert pairs", "model", "penalty", "rollouts", "cost", "NPG", "policy", "simulator"):
@@ -206,3 +206,23 @@ def test_the_diagrams_draw_what_their_captions_name():
     cliff = diagrams.cliff_world(n_good=4)
     assert all(f"$s_{k}$" in texts(cliff) for k in range(1, 5)) and "$B$" in texts(cliff)
     assert "expert action: cost 0" in texts(cliff) and "slip: cost 1" in texts(cliff)
+
+
+def test_the_readme_names_every_module_of_the_package_in_its_folder():
+    """The README's package table (folder | part of the book | modules) lists exactly the modules
+    that each folder of milo_lite holds, and the top level's shared helpers."""
+    import re
+    text = (ROOT / "README.md").read_text()
+    table = text.split("### The package", 1)[1].split("\n\n")[2]
+    listed = {}
+    for row in table.splitlines()[2:]:
+        folder, _, modules = [c.strip() for c in row.strip("|").split(" | ", 2)]
+        # the module names are the backticked words that open each item of the list
+        names = {m.group(1) for m in re.finditer(r"(?:^|, )`([a-z_]+)`", modules)}
+        listed["" if folder == "top level" else folder.strip("`/")] = names
+    pkg = ROOT / "milo_lite"
+    found = {"": {p.stem for p in pkg.glob("*.py") if p.stem != "__init__"}}
+    for d in pkg.iterdir():
+        if d.is_dir() and (d / "__init__.py").exists():
+            found[d.name] = {p.stem for p in d.glob("*.py") if p.stem != "__init__"}
+    assert listed == found

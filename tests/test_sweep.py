@@ -123,7 +123,7 @@ def test_a_bad_sweep_file_is_refused_with_its_field(tmp_path):
 
 def test_cells_share_an_ensemble_key_exactly_when_prepare_shares_the_fit(fake_hopper_data):
     import importlib.util
-    from milo_lite import mujoco_experiments as mx
+    from milo_lite.experiments import mujoco as mx
     spec = importlib.util.spec_from_file_location("reproduce", ROOT / "data_scripts" / "reproduce.py")
     reproduce = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(reproduce)

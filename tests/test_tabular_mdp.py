@@ -5,9 +5,7 @@ import numpy as np
 import pytest
 from conftest import random_mdp
 
-from milo_lite.tabular import (TabularMDP, average_occupancy, behaviour_distribution, concentrability,
-                               evaluate, occupancy, q_values, sample_expert_data, sample_offline_counts,
-                               sample_offline_data, uniform_policy)
+from milo_lite.tabular import (TabularMDP, average_occupancy, behaviour_distribution, concentrability, evaluate, occupancy, q_values, sample_expert_data, sample_offline_counts, sample_offline_data, uniform_policy)
 
 
 def rollout(mdp, pi, n, rng):

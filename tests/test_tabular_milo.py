@@ -5,10 +5,7 @@ import numpy as np
 import pytest
 from conftest import random_mdp
 
-from milo_lite.tabular import (EmpiricalModel, average_occupancy, behaviour_cloning, best_response,
-                               deterministic_policy, empirical_distribution, milo_objective, occupancy,
-                               penalty, sample_expert_data, sample_offline_counts, solve_game, solve_lp,
-                               theorem1_bound, uniform_policy)
+from milo_lite.tabular import (EmpiricalModel, average_occupancy, behaviour_cloning, best_response, deterministic_policy, empirical_distribution, milo_objective, occupancy, penalty, sample_expert_data, sample_offline_counts, solve_game, solve_lp, theorem1_bound, uniform_policy)
 
 
 def tiny_problem(rng, S=3, A=2, H=3, n_o=60, n_e=15):

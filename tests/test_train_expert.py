@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-pytest.importorskip("milo_lite.envs", exc_type=ImportError)
-from milo_lite.data_policies import SquashedGaussianMLP  # noqa: E402
+pytest.importorskip("milo_lite.envs.mujoco", exc_type=ImportError)
+from milo_lite.data.policies import SquashedGaussianMLP  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--task", "Hopper", "--start-steps", "300", "--batch-size", "32", "--hidden", "32",

@@ -3,11 +3,8 @@ pessimistic min-max solved exactly (LP) and by the practical game, baselines
 and Theorem 1's bound."""
 from .baselines import behaviour_cloning
 from .bounds import log_card_indicator_class, theorem1_bound
-from .mdp import (TabularMDP, as_policy, average_occupancy, behaviour_distribution, concentrability,
-                  deterministic_policy, evaluate, occupancy, q_values, sample_expert_data,
-                  sample_offline_counts, sample_offline_data, sample_pairs, uniform_policy)
-from .milo import (best_response, empirical_distribution, milo_objective, policy_from_occupancy,
-                   solve_game, solve_lp)
+from .mdp import (TabularMDP, as_policy, average_occupancy, behaviour_distribution, concentrability, deterministic_policy, evaluate, occupancy, q_values, sample_expert_data, sample_offline_counts, sample_offline_data, sample_pairs, uniform_policy)
+from .milo import (best_response, empirical_distribution, milo_objective, policy_from_occupancy, solve_game, solve_lp)
 from .model import EmpiricalModel, l1_model_error, penalty, transition_counts
 from .worlds import CliffWorld, cliff_world
 

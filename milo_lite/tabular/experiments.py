@@ -13,8 +13,7 @@ from ..presets import get_preset
 from ..stats import mean_std as _mean_std
 from .baselines import behaviour_cloning
 from .bounds import log_card_indicator_class, theorem1_bound
-from .mdp import (average_occupancy, behaviour_distribution, concentrability, evaluate, occupancy,
-                  sample_expert_data, sample_offline_counts)
+from .mdp import (average_occupancy, behaviour_distribution, concentrability, evaluate, occupancy, sample_expert_data, sample_offline_counts)
 from .milo import empirical_distribution, solve_game, solve_lp
 from .model import EmpiricalModel, l1_model_error, penalty
 from .worlds import cliff_world

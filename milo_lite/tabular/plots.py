@@ -1,9 +1,9 @@
-"""Figures of the tabular chapters (book style from :mod:`milo_lite.style`)."""
+"""Figures of the tabular chapters (book style from :mod:`milo_lite.plots.style`)."""
 from __future__ import annotations
 
 import numpy as np
 
-from .. import style
+from ..plots import style
 from .experiments import METHODS
 
 

@@ -35,7 +35,7 @@ from ..presets import get_preset
 from ..stats import mean_se
 from .baselines import behaviour_cloning
 from .bounds import log_card_indicator_class, theorem1_bound
-from .mdp import TabularMDP, average_occupancy, concentrability, evaluate, sample_expert_data, sample_offline_counts
+from .mdp import (TabularMDP, average_occupancy, concentrability, evaluate, sample_expert_data, sample_offline_counts)
 from .milo import empirical_distribution, solve_lp
 from .model import EmpiricalModel, penalty
 

@@ -28,13 +28,12 @@ import torch
 
 from . import mmd
 from .bc import BCConfig, behaviour_cloning
-from .checks import as_tensor, positive, same_length
+from ..checks import as_tensor, positive, same_length
 from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction, policy_update
-from .models import DynamicsEnsemble
+from ..models.ensemble import DynamicsEnsemble
 from .penalties import EnsembleDiscrepancy, SigmaPenalty
 from .rollouts import Batch, CalibratedModelEnv, ModelEnv, clip_action, concat, rollout
-from .io import (FileCheckError, atomic_torch_save, load_state_checked, load_torch, read_json,
-                 to_builtin, write_json_atomic, write_text_atomic)
+from ..io import (FileCheckError, atomic_torch_save, load_state_checked, load_torch, read_json, to_builtin, write_json_atomic, write_text_atomic)
 
 
 @dataclass

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import read_json, save_npz_atomic, write_json_atomic
+from ..io import read_json, save_npz_atomic, write_json_atomic
 
 FIELDS = {"offline": ("s", "a", "s_next"), "expert": ("s", "a")}
 

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .checks import as_tensor
+from ..checks import as_tensor
 
 
 def second_moment(phi: torch.Tensor) -> torch.Tensor:

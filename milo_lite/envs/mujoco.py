@@ -350,7 +350,7 @@ def register_envs() -> None:
     """Register MiloHopper-v0 ... MiloHumanoid-v0 with gymnasium (idempotent)."""
     for spec in TASKS.values():
         if spec.env_id not in gym.registry:
-            gym.register(spec.env_id, entry_point="milo_lite.envs:MiloEnv",
+            gym.register(spec.env_id, entry_point="milo_lite.envs.mujoco:MiloEnv",
                          kwargs={"task": spec.name}, max_episode_steps=spec.horizon)
 
 
@@ -443,7 +443,7 @@ def save_video(frames: np.ndarray, path, fps: int | None = None, task: str | Tas
     path = Path(path)
     if path.suffix.lower() != ".gif":
         raise ValueError(f"save_video writes GIF files, got {path.name!r}")
-    from .io import atomic_path
+    from ..io import atomic_path
     imgs = [Image.fromarray(f) for f in frames]
     with atomic_path(path, ".tmp.gif") as tmp:
         imgs[0].save(tmp, save_all=True, append_images=imgs[1:], duration=round(1000 / fps), loop=0)

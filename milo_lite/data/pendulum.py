@@ -6,10 +6,10 @@ from pathlib import Path
 
 import torch
 
-from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction, policy_update
-from .pendulum import Pendulum, PendulumFeatures
-from .rollouts import rollout
-from .io import FileCheckError, atomic_torch_save, field, load_state_checked, load_torch, read_json
+from ..engine.npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction, policy_update
+from ..envs.pendulum import Pendulum, PendulumFeatures
+from ..engine.rollouts import rollout
+from ..io import FileCheckError, atomic_torch_save, field, load_state_checked, load_torch, read_json
 
 POLICY_KW = {"hidden": (32, 32)}
 

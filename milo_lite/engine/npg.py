@@ -18,7 +18,7 @@ import torch
 from torch import nn
 from torch.nn.utils import parameters_to_vector, vector_to_parameters
 
-from .checks import positive
+from ..checks import positive
 
 
 def mlp(sizes, activation=nn.Tanh) -> nn.Sequential:

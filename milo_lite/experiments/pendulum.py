@@ -8,18 +8,18 @@ import numpy as np
 import torch
 from scipy.stats import spearmanr
 
-from .bc import BCConfig, behaviour_cloning
-from .coverage import gaussian_l1
-from .milo import Milo, MiloConfig
-from .models import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble
-from .npg import NPGConfig, PGConfig, ValueFunction
-from .penalties import max_pairwise_discrepancy
-from .pendulum import Pendulum, PendulumFeatures, cost_input, uniform_box
-from .pendulum_data import evaluate_policy, load_policies, make_datasets, new_policy
-from .parallel import in_arm, per_seed
-from .presets import get_preset
+from ..engine.bc import BCConfig, behaviour_cloning
+from ..models.coverage import gaussian_l1
+from ..engine.milo import Milo, MiloConfig
+from ..models.ensemble import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble
+from ..engine.npg import NPGConfig, PGConfig, ValueFunction
+from ..engine.penalties import max_pairwise_discrepancy
+from ..envs.pendulum import Pendulum, PendulumFeatures, cost_input, uniform_box
+from ..data.pendulum import evaluate_policy, load_policies, make_datasets, new_policy
+from ..parallel import in_arm, per_seed
+from ..presets import get_preset
 
-POLICY_DIR = Path(__file__).resolve().parents[1] / "data" / "pendulum"
+POLICY_DIR = Path(__file__).resolve().parents[2] / "data" / "pendulum"   # the repository's data/
 
 
 @dataclass

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from .npg import GaussianPolicy, init_from, mlp
+from ..engine.npg import GaussianPolicy, init_from, mlp
 
 
 @dataclass

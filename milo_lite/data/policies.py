@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .io import field, read_json, save_npz_atomic
+from ..io import field, read_json, save_npz_atomic
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 ACT_MODES = ("mean", "sample", "uniform")
@@ -81,7 +81,7 @@ class SquashedGaussianMLP(nn.Module):
     def load_npz(cls, path) -> "SquashedGaussianMLP":
         """A policy written by :meth:`save_npz`, checked: sizes in range before anything is allocated,
         ``act_scale`` finite and > 0, weights finite, ``obs_std`` > 0, ``obs_clip`` > 0."""
-        from .io import check_sizes, load_state_checked
+        from ..io import check_sizes, load_state_checked
         path = Path(path)
         if not path.exists():
             raise FileNotFoundError(f"policy file {path} does not exist")
@@ -116,7 +116,7 @@ class SquashedGaussianMLP(nn.Module):
 
 @dataclass
 class DataPolicy:
-    """A policy as the data scripts run it (``mujoco_data.collect`` draws its noise)."""
+    """A policy as the data scripts run it (``milo_lite.data.mujoco.collect`` draws its noise)."""
     name: str
     act_mode: str
     net: SquashedGaussianMLP | None
@@ -158,7 +158,7 @@ def load_policies(task: str, data_dir="data") -> dict:
 
 def load_policy(task: str, name: str, data_dir="data") -> DataPolicy:
     """One of the task's committed policies ("expert", "behaviour_50", "behaviour_25", "random")."""
-    from .envs import action_bounds, get_task
+    from ..envs.mujoco import action_bounds, get_task
     meta = load_policies(task, data_dir)
     entry = meta["policies"].get(name)
     if entry is None:

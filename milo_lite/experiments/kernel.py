@@ -1,6 +1,6 @@
 """MILO with KNR and GP models on the pendulum test beds (chapters "KNR" and "Gaussian processes").
 
-MILO here is the engine's loop (:class:`milo_lite.milo.Milo`) with a calibrated model
+MILO here is the engine's loop (:class:`milo_lite.engine.milo.Milo`) with a calibrated model
 in place of the ensemble: its sigma is the penalty, its P_hat the simulator.
 
 The KNR experiment uses offline data from a behaviour policy whose actuator is limited
@@ -18,19 +18,19 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from .coverage import calibration_violations, relative_condition_number, second_moment
-from .io import read_json
-from .gp import GPModel, Kernel, RFFGP, bayes_beta, effective_dimension, fit_hyperparameters, nystrom_eigenvalues
-from .knr import KNRModel
-from .pendulum import TASKS, Pendulum, uniform_box
-from .pendulum_data import load_policies, make_datasets
-from .pendulum_experiments import run_bc, run_milo
-from .parallel import in_arm, per_seed
-from .presets import get_preset
-from . import stats
-from .rollouts import CalibratedModelEnv, rollout
+from ..models.coverage import calibration_violations, relative_condition_number, second_moment
+from ..io import read_json
+from ..models.gp import (GPModel, Kernel, RFFGP, bayes_beta, effective_dimension, fit_hyperparameters, nystrom_eigenvalues)
+from ..models.knr import KNRModel
+from ..envs.pendulum import TASKS, Pendulum, uniform_box
+from ..data.pendulum import load_policies, make_datasets
+from .pendulum import run_bc, run_milo
+from ..parallel import in_arm, per_seed
+from ..presets import get_preset
+from .. import stats
+from ..engine.rollouts import CalibratedModelEnv, rollout
 
-DATA = Path(__file__).resolve().parents[1] / "data"
+DATA = Path(__file__).resolve().parents[2] / "data"   # the repository's data/
 
 
 @dataclass

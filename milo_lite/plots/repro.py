@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 
 from . import style
-from .data_policies import load_policies
-from .envs import TASKS
-from .mujoco_experiments import METHODS, read_result
-from .stats import sample_std
+from ..data.policies import load_policies
+from ..envs.mujoco import TASKS
+from ..experiments.mujoco import METHODS, read_result
+from ..stats import sample_std
 
 BASELINES = ("bc_expert", "bc_offline_expert", "valuedice")
 # the penalty-weight study's larger lambda per task (Hopper: the authors' code's value; Walker2d:

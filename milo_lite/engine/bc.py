@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .checks import as_tensor, positive, same_length
+from ..checks import as_tensor, positive, same_length
 from .npg import GaussianPolicy
 
 

@@ -18,20 +18,20 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import mujoco_data
-from .bc import BCConfig, behaviour_cloning
-from .checks import integer, number_in
-from .envs import action_bounds, get_task, make, reward_fn, termination_fn
-from .io import MAX_ROWS, FileCheckError, file_lock, load_state_checked, load_torch, read_json, write_json_atomic
-from .milo import Milo, MiloConfig
-from .mmd import RFF_KINDS, check_lambda
-from .models import (DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ensemble, precision_name,
-                     precision_override, resolve_precision, save_ensemble, use_master_weights)
-from .npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
-from .presets import get_preset
-from .stats import sample_std
-from .utils import torch_threads
-from .valuedice import ValueDiceConfig, valuedice
+from ..data import mujoco as mujoco_data
+from ..engine.bc import BCConfig, behaviour_cloning
+from ..checks import integer, number_in
+from ..envs.mujoco import action_bounds, get_task, make, reward_fn, termination_fn
+from ..io import (MAX_ROWS, FileCheckError, file_lock, load_state_checked, load_torch, read_json, write_json_atomic)
+from ..engine.milo import Milo, MiloConfig
+from ..engine.mmd import RFF_KINDS, check_lambda
+from ..models.ensemble import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ensemble, save_ensemble
+from ..models.precision import precision_name, precision_override, resolve_precision, use_master_weights
+from ..engine.npg import GaussianPolicy, NPGConfig, PGConfig, ValueFunction
+from ..presets import get_preset
+from ..stats import sample_std
+from ..utils import torch_threads
+from ..baselines.valuedice import ValueDiceConfig, valuedice
 
 IMITATION_METHODS = ("milo", "milo_no_penalty", "bc_expert", "bc_offline_expert", "valuedice")
 """MILO and the imitation baselines (the paper's Figure 2 and Table 3)."""
@@ -331,7 +331,7 @@ def check_loop_method(method: str) -> None:
 
 def known_cost(task: str, offline: dict, batch_size: int = 65536) -> tuple:
     """(c, r_ref): offline RL's known cost c(s, a, s') = -r(s, a, s') / r_ref, r the task's reward
-    (the simulator's, in torch: :func:`milo_lite.envs.reward_fn`) and r_ref the
+    (the simulator's, in torch: :func:`milo_lite.envs.mujoco.reward_fn`) and r_ref the
     ``RL_REWARD_QUANTILE`` quantile of r over the offline transitions. c is about -1 at the best
     rewards the data shows, the size of MILO's clamped cost, so b on [0, 1] weighs alike; it stays
     negative where r > 0, so that surviving pays, as the healthy bonus makes it in the simulator."""
@@ -716,7 +716,7 @@ def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="
     else:
         out = None if scratch is None else Path(scratch) / f"{method}_seed{seed}"
         res = run_milo(prep, cfg, seed, method, out_dir=out, progress=progress)
-    from .data_policies import load_policies
+    from ..data.policies import load_policies
     pols = load_policies(spec.name, data_dir)["policies"]
     r_exp, r_rand = pols["expert"]["return_mean"], pols["random"]["return_mean"]
     final = res["final"]
@@ -748,7 +748,7 @@ def policy_file(result_file) -> Path:
 def read_result(result_file) -> dict:
     """A result file written by ``reproduce.py run``, checked: every field the scripts and chapters
     read is there, of its type, and the final scores are finite numbers."""
-    from .io import check_sizes, field as need
+    from ..io import check_sizes, field as need
     path, what = Path(result_file), "result file"
     res = read_json(path, what, "rerun the command it holds")
     task = need(res, "task", str, path, what)

@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .data_policies import DataPolicy
-from .envs import get_task, make
-from .checks import integer
-from .parallel import map_jobs
-from .io import MAX_ROWS, MAX_SEED, FileCheckError, file_lock, read_json, save_npz_atomic, write_json_atomic
+from .policies import DataPolicy
+from ..envs.mujoco import get_task, make
+from ..checks import integer
+from ..parallel import map_jobs
+from ..io import MAX_ROWS, MAX_SEED, FileCheckError, file_lock, read_json, save_npz_atomic, write_json_atomic
 
 FLOAT_FIELDS = ("s", "a", "s_next", "r")
 BOOL_FIELDS = ("terminated", "truncated")
@@ -164,7 +164,7 @@ def save(path, arrays: dict, meta: dict) -> Path:
 def validate(data: dict, task: str, where="dataset") -> int:
     """Check the arrays of a dataset for ``task`` (fields, dtypes, shapes, finiteness, actions inside
     the action box, whole episodes, s' == next s); returns the row count. Errors name ``where``."""
-    from .envs import action_bounds
+    from ..envs.mujoco import action_bounds
     spec = get_task(task)
     dims = {"s": spec.obs_dim, "a": spec.act_dim, "s_next": spec.obs_dim}
     n = None
@@ -285,8 +285,8 @@ def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, off
 
     A file whose sidecar says it was made from the same policy file, seed and size is reused
     (after validation); anything else is regenerated."""
-    from .data_policies import load_policies
-    from .utils import cpu_info
+    from .policies import load_policies
+    from ..utils import cpu_info
     if preset not in OFFLINE_SIZE:
         raise ValueError(f"preset must be one of {list(OFFLINE_SIZE)}, got {preset!r}")
     # sizes are checked before anything runs: 0 is not "the default", 1e12 rows is not a dataset
@@ -327,8 +327,8 @@ def make_all_datasets(tasks, preset: str, seed: int = 0, data_dir="data", *, wor
 
 
 def _make_files(spec, preset, seed, data_dir, out, jobs, meta_pol, cpu_path, reuse, progress, command):
-    from .data_policies import load_policy
-    from .utils import command_line, versions
+    from .policies import load_policy
+    from ..utils import command_line, versions
     import time
     written = {}
     for fname, pname, size in jobs:
@@ -379,7 +379,7 @@ def coverage_mmd(expert_sa: np.ndarray, offline_sa: np.ndarray, generator: torch
     usual two-sample choice). MILO's cost uses q = 0.1, a kernel narrow enough to tell the
     policy from the expert near the expert, but under it every dataset far from the expert looks
     about equally far. Up to ``max_points`` rows of each side are used (uniformly drawn)."""
-    from .mmd import RandomFourierFeatures, mmd, quantile_bandwidth
+    from ..engine.mmd import RandomFourierFeatures, mmd, quantile_bandwidth
     x_e = torch.as_tensor(expert_sa, dtype=torch.float64)
     x_o = torch.as_tensor(offline_sa, dtype=torch.float64)
     if x_e.ndim != 2 or x_o.ndim != 2 or x_e.shape[1] != x_o.shape[1]:

@@ -25,7 +25,7 @@ from typing import Callable
 
 import torch
 
-from .checks import as_tensor, cholesky, positive, same_length
+from ..checks import as_tensor, cholesky, positive, same_length
 
 
 # kernels -----------------------------------------------------------------------

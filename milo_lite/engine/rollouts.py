@@ -136,7 +136,7 @@ class CalibratedModelEnv:
     """A calibrated model (KNR, GP) as an environment: s' ~ P_hat(.|s, a), and the penalty.
 
     The model provides ``sample_next(s, a, generator)``; ``penalty(s, a)`` is any
-    :mod:`milo_lite.penalties` callable.  There are no members to choose: the model's
+    :mod:`milo_lite.engine.penalties` callable.  There are no members to choose: the model's
     own noise is the randomness, as in the paper's P_hat.
     """
 

@@ -1,11 +1,11 @@
-"""Figures and interactive views of the KNR and GP chapters (one style: :mod:`milo_lite.style`)."""
+"""Figures and interactive views of the KNR and GP chapters (one style: :mod:`milo_lite.plots.style`)."""
 from __future__ import annotations
 
 import numpy as np
 import torch
 
 from . import style
-from .pendulum import wrap_angle
+from ..envs.pendulum import wrap_angle
 
 TH_RANGE, THD_RANGE = (-np.pi, np.pi), (-8.0, 8.0)
 

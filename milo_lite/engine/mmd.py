@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .checks import as_tensor, positive
+from ..checks import as_tensor, positive
 
 
 # frequencies W ~ N(0, I) / bw (an RBF kernel, the paper) or U[0, 1) / bw (the authors' code)

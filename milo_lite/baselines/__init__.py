@@ -1,0 +1,1 @@
+"""Imitation baselines beyond behaviour cloning: ``valuedice`` (offline ValueDICE)."""

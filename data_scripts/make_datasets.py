@@ -4,7 +4,7 @@
     python data_scripts/make_datasets.py --task all --preset cpu --seed 0
 
 Writes under data/<task>/<preset>/ (not committed), each as NAME.npz + NAME.json:
-  expert_pool            100 whole trajectories of the expert (mean action), all presets
+  expert_pool            whole trajectories of the expert (mean action): 100 in cpu and paper, 25 in smoke
   offline_behaviour_50   offline transitions of the ~50% behaviour policy (sampled actions)
   offline_behaviour_25   ... of the ~25% policy
   offline_random         ... of uniform random actions

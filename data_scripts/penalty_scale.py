@@ -29,7 +29,7 @@ from milo_lite.engine.npg import ValueFunction
 from milo_lite.engine.rollouts import clip_action
 from milo_lite.utils import command_line, versions
 from milo_lite.io import write_json_atomic
-from reproduce import add_result_arguments, load_result_run  # noqa: E402  (this folder)
+from reproduce import add_result_arguments, load_result_run   # (this folder)
 
 
 def cost_terms(loop, batch, lam: float, clip: str) -> dict:

@@ -164,7 +164,9 @@ def load_torch(path, what: str = "file", fix: str = "delete it to make it again"
         detail = [ln.strip() for ln in str(e).splitlines() if ln.strip().startswith(("Unsupported", "Trying"))]
         raise FileCheckError(f"{what} {path} is damaged or not a file of tensors and plain values "
                              f"(the safe loader refused it: {(detail or ['unreadable'])[0][:200]}); {fix}") from None
-    except (EOFError, OSError, RuntimeError, zipfile.BadZipFile, ValueError) as e:
+    except (EOFError, OSError, RuntimeError, zipfile.BadZipFile, ValueError, KeyError, IndexError, TypeError,
+            AttributeError, UnicodeDecodeError, OverflowError, MemoryError) as e:
+        # (random bytes read as a legacy pickle can fail in the unpickler with any of these)
         raise FileCheckError(f"{what} {path} is damaged or not a torch file "
                              f"({type(e).__name__}: {str(e)[:200] or 'ends early'}); {fix}") from None
     if not isinstance(obj, dict):

@@ -56,8 +56,10 @@ def test_load_torch_refuses_empty_truncated_random_and_pickled_objects(tmp_path)
     assert torch.equal(mio.load_torch(good)["w"], torch.ones(3))
     raw = good.read_bytes()
     cases = {"empty.pt": (b"", "empty"), "half.pt": (raw[: len(raw) // 2], "damaged or not a torch file"),
-             "random.pt": (os.urandom(2000), "damaged or not"),
              "object.pt": (None, "not a file of tensors")}
+    # random bytes, seeded: these fail in torch's weights-only unpickler with an UnpicklingError (0),
+    # an IndexError (17), a UnicodeDecodeError (54) and a KeyError (62); os.urandom once drew a KeyError
+    cases |= {f"random{k}.pt": (np.random.default_rng(k).bytes(2000), "damaged or not") for k in (0, 17, 54, 62)}
     for name, (content, match) in cases.items():
         p = tmp_path / name
         if content is None:

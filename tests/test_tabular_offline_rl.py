@@ -86,3 +86,40 @@ def test_a_cell_summarises_its_per_mdp_numbers():
     assert c["penalty_gain"]["leave"]["mean"] == pytest.approx(gain.mean())
     assert c["under_bound"] == sum(r["rl"]["leave, b x 1"] <= r["bound"] + 1e-9 for r in runs)
     assert c["vacuous_share"] == pytest.approx(np.mean([r["bound"] >= cfg.H for r in runs]))
+
+
+def test_the_coverage_experiments_expert_data_and_scores():
+    """suboptimal_expert is the best deterministic policy for the noisy cost (brute force) and no
+    better than pi* for the true one; covering puts w on the covered policy's occupancy and nothing
+    on the other policy's own pairs; coverage_mdp's scores are V^pi - V^{pi*} of its policies."""
+    rng = np.random.default_rng(3)
+    w = rm.random_world(rng, n_good=2, n_bad=1, A=2, H=2)
+    mdp = w.mdp
+    noisy_rng = np.random.default_rng(8)
+    pi_e = orl.suboptimal_expert(mdp, noisy_rng, 0.5)
+    noisy = mdp.cost + 0.5 * np.random.default_rng(8).random(mdp.cost.shape)
+    best = min(value(mdp.P, noisy, mdp.d0, pi) for pi in all_deterministic(mdp.H, mdp.S, mdp.A))
+    assert value(mdp.P, noisy, mdp.d0, pi_e) == pytest.approx(best, abs=1e-12)
+    assert value(mdp.P, mdp.cost, mdp.d0, pi_e) >= value(mdp.P, mdp.cost, mdp.d0, w.expert) - 1e-12
+    with pytest.raises(ValueError, match="noise"):
+        orl.suboptimal_expert(mdp, rng, 0.0)
+
+    cfg = rm.MapConfig(n_mdps=2, n_o=5_000)
+    big = rm.random_world(np.random.default_rng(1), **{k: getattr(cfg, k) for k in rm.WORLD_KNOBS})
+    other = orl.suboptimal_expert(big.mdp, np.random.default_rng(2), 0.5)
+    from milo_lite.tabular.mdp import average_occupancy, concentrability
+    d_c, d_a = average_occupancy(big.mdp, big.expert), average_occupancy(big.mdp, other)
+    rho = orl.covering(big.mdp, big.expert, other, np.random.default_rng(4), weight=0.5, other_share=0.25)
+    assert rho.sum() == pytest.approx(1.0) and (rho >= 0).all()
+    assert concentrability(d_c, rho) == pytest.approx(2.0)
+    only_avoid = (d_a > 1e-12) & (d_c <= 1e-12)
+    assert only_avoid.any() and (rho[only_avoid] == 0).all() and concentrability(d_a, rho) == np.inf
+    spread = (rho - 0.5 * d_c)[d_c <= 1e-12]
+    assert np.isclose(spread.sum(), 0.5) and len(np.unique(spread[spread > 0].round(15))) == 1   # uniform over its pairs
+
+    r = orl.coverage_mdp(cfg, 0)
+    assert r == orl.coverage_mdp(cfg, 0)                                                   # same seed, same numbers
+    assert r["expert"] >= -1e-12 and all(r[d]["rl_no_penalty"] >= -1e-12 for d in orl.COVERAGE_DATA)
+    assert r["covers_pi_e"]["C_pie"] == pytest.approx(2.0) and r["covers_pi_e"]["C_pistar"] == np.inf
+    out = orl.coverage_cell(cfg)
+    assert out["covers_pi_star"]["rl"]["per_mdp"][0] == pytest.approx(r["covers_pi_star"]["rl"])

@@ -15,11 +15,11 @@ from dataclasses import replace
 import numpy as np
 
 from .baselines import behaviour_cloning
-from .mdp import TabularMDP, average_occupancy, concentrability, evaluate
+from .mdp import TabularMDP, average_occupancy, concentrability, evaluate, sample_expert_data, sample_offline_counts
 from .milo import empirical_distribution
 from .model import EmpiricalModel, penalty
 from ..stats import mean_se
-from .random_mdps import MapConfig, Variant, draw, halt_mdp, milo_policy, plan
+from .random_mdps import WORLD_KNOBS, MapConfig, Variant, draw, halt_mdp, milo_policy, plan, random_world
 
 
 def rl_bound(d_star: np.ndarray, sigma: np.ndarray, H: int) -> float:
@@ -91,4 +91,79 @@ def cell(cfg: MapConfig, variants=RL_VARIANTS, **knobs) -> dict:
     out["under_bound"] = int((rl_pen <= bound + 1e-9).sum())
     out["n_mdps"] = c.n_mdps
     out["C_pistar"] = float(np.mean([r["C_pistar"] for r in runs]))
+    return out
+
+
+# ---- whose coverage: pi* for offline RL, pi_e for MILO ----------------------------------------
+
+COVERAGE_DATA = ("covers_pi_e", "covers_pi_star")
+
+
+def suboptimal_expert(mdp: TabularMDP, rng: np.random.Generator, noise: float) -> np.ndarray:
+    """An expert that is not pi*: the optimal policy for the cost plus uniform noise in [0, noise) on
+    every pair (a demonstrator with its own preferences); deterministic, shape (H, S, A)."""
+    if noise <= 0:
+        raise ValueError(f"noise must be > 0 (noise 0 is pi* itself), got {noise}")
+    return plan(mdp.P, mdp.cost + noise * rng.random(mdp.cost.shape), mdp.H)
+
+
+def covering(mdp: TabularMDP, cover: np.ndarray, avoid: np.ndarray, rng: np.random.Generator, *,
+             weight: float = 0.5, other_share: float = 0.25) -> np.ndarray:
+    """rho = w d^{cover} + (1 - w) uniform over a random ``other_share`` of the pairs that neither policy
+    takes: the data cover ``cover`` and, of ``avoid``, only the pairs the two policies share."""
+    d_c, d_a = average_occupancy(mdp, cover), average_occupancy(mdp, avoid)
+    others = np.flatnonzero((d_c.ravel() <= 1e-12) & (d_a.ravel() <= 1e-12))
+    u = np.zeros(d_c.size)
+    if len(others):
+        pick = rng.choice(others, max(1, int(round(other_share * len(others)))), replace=False)
+        u[pick] = 1.0 / len(pick)
+    else:
+        weight = 1.0
+    return weight * d_c + (1 - weight) * u.reshape(d_c.shape)
+
+
+def coverage_mdp(cfg: MapConfig, seed: int, noise: float = 0.5, missing: str = "leave") -> dict:
+    """On MDP ``seed`` (the random family of ``cfg``) with an expert pi_e that is not pi*
+    (:func:`suboptimal_expert`): for data covering pi_e but not pi*, and data covering pi* but not
+    pi_e (same size, same share of other pairs), the suboptimality V^pi - V^{pi*} of offline RL with
+    and without b (``missing``: the paper's "leave" or "halt"), MILO (HALT, the theory's penalty, n_e
+    pairs of pi_e), BC on those pairs,
+    the expert and the behaviour policy, with C^{pi*} and C^{pi_e} of the data, and the share of
+    (good state, step) pairs where pi_e differs from pi*."""
+    rng = np.random.default_rng([seed, 29])
+    w = random_world(rng, **{k: getattr(cfg, k) for k in WORLD_KNOBS})
+    mdp, star = w.mdp, w.expert
+    pi_e = suboptimal_expert(mdp, rng, noise)
+    v_star = evaluate(mdp, star)
+    sub = lambda pi: evaluate(mdp, pi) - v_star    # noqa: E731
+    es, ea = sample_expert_data(mdp, pi_e, cfg.n_e, rng)
+    d_e = empirical_distribution(mdp.S, mdp.A, es, ea)
+    d_star, d_pie = average_occupancy(mdp, star), average_occupancy(mdp, pi_e)
+    out = {"expert": sub(pi_e), "bc": sub(behaviour_cloning(mdp.S, mdp.A, mdp.H, es, ea)),
+           # share of (good state, step) pairs where pi_e acts otherwise than pi* (in bad states every action costs 1)
+           "differs": float((np.abs(star - pi_e).sum(-1) > 0)[:, :w.n_good].mean())}
+    for name, (cover, avoid) in zip(COVERAGE_DATA, ((pi_e, star), (star, pi_e))):
+        rho = covering(mdp, cover, avoid, rng, weight=cfg.expert_weight, other_share=cfg.other_share)
+        model = EmpiricalModel(sample_offline_counts(mdp, rho, cfg.n_o, rng), cfg.lam)
+        sigma = model.sigma(cfg.delta)
+        beh = np.where(rho.sum(1, keepdims=True) > 0, rho / np.maximum(rho.sum(1, keepdims=True), 1e-300), 1.0 / mdp.A)
+        milo_pi, _ = milo_policy(mdp, model, sigma, d_e, MILO_VARIANT)
+        out[name] = {"rl": sub(offline_rl_policy(mdp, model, sigma, Variant(missing, 1.0))),
+                     "rl_no_penalty": sub(offline_rl_policy(mdp, model, sigma, Variant(missing, 0.0))),
+                     "milo": sub(milo_pi), "behaviour": sub(np.broadcast_to(beh, (mdp.H, mdp.S, mdp.A))),
+                     "C_pistar": concentrability(d_star, rho), "C_pie": concentrability(d_pie, rho)}
+    return out
+
+
+def coverage_cell(cfg: MapConfig, noise: float = 0.5, missing: str = "leave") -> dict:
+    """:func:`coverage_mdp` over cfg.n_mdps MDPs: per data and method the mean suboptimality, its
+    standard error and the per-MDP values; the expert's and BC's the same way."""
+    runs = [coverage_mdp(cfg, seed, noise, missing) for seed in range(cfg.n_mdps)]
+    stat = lambda x: dict(zip(("mean", "se"), mean_se(np.asarray(x))), per_mdp=list(map(float, x)))   # noqa: E731
+    out = {k: stat([r[k] for r in runs]) for k in ("expert", "bc", "differs")}
+    for name in COVERAGE_DATA:
+        out[name] = {k: stat([r[name][k] for r in runs]) for k in ("rl", "rl_no_penalty", "milo", "behaviour")}
+        for k in ("C_pistar", "C_pie"):
+            out[name][k] = [float(r[name][k]) for r in runs]
+    out["n_mdps"], out["noise"], out["missing"] = cfg.n_mdps, noise, missing
     return out

@@ -2,6 +2,7 @@
 import copy
 import math
 import warnings
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -674,3 +675,58 @@ def test_milo_takes_a_penalty_object_and_defaults_to_the_models_own():
 
 def json_rows(rows):
     return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+class _Interrupt(Exception):
+    pass
+
+
+@pytest.mark.parametrize("precision,master", [("float32", "off"), ("bfloat16", "on")])
+def test_a_killed_ensemble_fit_resumes_from_its_checkpoint_bit_for_bit(tmp_path, precision, master):
+    """Stopped after epoch 3 (an exception from the epoch log) and called again with the same
+    checkpoint, the fit ends with exactly the weights, best epochs and history of an uninterrupted
+    one, with torch's AdamW and with the master-weight AdamW."""
+    s, a, s2 = toy_transitions()
+    cfg = EnsembleFitConfig(epochs=10, batch_size=64, lr=0.3, patience=1, bootstrap=True, precision=precision,
+                            master_weights=master)
+    ref = DynamicsEnsemble(3, 1, 3, hidden=(16, 16), member_seeds=[5, 6, 7])
+    rep_ref = fit_ensemble(ref, s, a, s2, cfg)
+
+    def stop_at_3(row):
+        if row["epoch"] == 3:
+            raise _Interrupt
+    ckpt = tmp_path / "fit.pt"
+    first = DynamicsEnsemble(3, 1, 3, hidden=(16, 16), member_seeds=[5, 6, 7])
+    with pytest.raises(_Interrupt):
+        fit_ensemble(first, s, a, s2, cfg, log=stop_at_3, checkpoint=ckpt)
+    assert ckpt.exists()
+    again = DynamicsEnsemble(3, 1, 3, hidden=(16, 16), member_seeds=[5, 6, 7])   # a new process's model
+    rep = fit_ensemble(again, s, a, s2, cfg, checkpoint=ckpt)
+    assert rep.resumed_from_epoch == 3 and rep_ref.resumed_from_epoch == 0
+    assert rep.best_epoch == rep_ref.best_epoch and rep.best_holdout_mse == rep_ref.best_holdout_mse
+    assert rep.history == rep_ref.history
+    # the checkpoint held a stopped member and a running one, and every member stopped before the end
+    assert 0 < sum(rep_ref.history[2]["active"]) < 3 and len(rep_ref.history) < cfg.epochs
+    for p, q in zip(again.state_dict().values(), ref.state_dict().values()):
+        assert torch.equal(p, q)
+    # the finished checkpoint resumes to the same end without training
+    once_more = DynamicsEnsemble(3, 1, 3, hidden=(16, 16), member_seeds=[5, 6, 7])
+    assert fit_ensemble(once_more, s, a, s2, cfg, checkpoint=ckpt).history == rep_ref.history
+    for p, q in zip(once_more.state_dict().values(), ref.state_dict().values()):
+        assert torch.equal(p, q)
+
+
+def test_an_ensemble_fit_checkpoint_of_another_fit_is_refused(tmp_path):
+    from milo_lite.io import FileCheckError
+    s, a, s2 = toy_transitions()
+    ckpt = tmp_path / "fit.pt"
+    cfg = EnsembleFitConfig(epochs=2, batch_size=64, lr=1e-3)
+    fit_ensemble(DynamicsEnsemble(3, 1, 2, hidden=(8,)), s, a, s2, cfg, checkpoint=ckpt)
+    for other, data in ((replace(cfg, lr=2e-3), (s, a, s2)), (cfg, (s, a, s2 + 1.0))):
+        with pytest.raises(FileCheckError, match=f"{ckpt}.*another fit"):
+            fit_ensemble(DynamicsEnsemble(3, 1, 2, hidden=(8,)), *data, other, checkpoint=ckpt)
+    with pytest.raises(FileCheckError, match="another fit"):     # other member seeds
+        fit_ensemble(DynamicsEnsemble(3, 1, 2, hidden=(8,), member_seeds=[3, 4]), s, a, s2, cfg, checkpoint=ckpt)
+    ckpt.write_bytes(b"not a checkpoint")
+    with pytest.raises(FileCheckError, match=f"{ckpt}"):
+        fit_ensemble(DynamicsEnsemble(3, 1, 2, hidden=(8,)), s, a, s2, cfg, checkpoint=ckpt)

@@ -421,13 +421,18 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
             if ens is None:
                 t0 = time.time()
                 ens = fresh
+                # a killed fit resumes from its last epoch (the checkpoint goes once the model is saved)
+                ckpt = path.with_suffix(".fit_checkpoint.pt") if path is not None else None
                 rep = fit_ensemble(ens, offline["s"], offline["a"], offline["s_next"],
-                                   replace(fit_cfg, progress=progress))
+                                   replace(fit_cfg, progress=progress), checkpoint=ckpt)
                 fit_info = {"best_epoch": rep.best_epoch, "best_holdout_mse": rep.best_holdout_mse,
                             "wall_s": time.time() - t0, "key": json.loads(key)}
+                if rep.resumed_from_epoch:   # wall_s then counts from the resume
+                    fit_info["resumed_from_epoch"] = rep.resumed_from_epoch
                 if path is not None:   # the fit record first, the weights last: the weights mark it whole
                     write_json_atomic(path.with_suffix(".fit.json"), fit_info)
                     save_ensemble(ens, path)
+                    ckpt.unlink()
     # the digests of both files this seed reads (BC and ValueDICE have no ensemble key to hold them)
     data_sha256 = {"expert_pool": pool["meta"].get("sha256"), f"offline_{level}": off["meta"].get("sha256")}
     return {"task": spec.name, "offline": offline, "offline_level": level, "expert": expert, "key": key,

@@ -16,7 +16,8 @@ import torch
 from torch import nn
 
 from ..checks import as_tensor, positive, same_length
-from .precision import MasterWeightAdamW, bf16_emulated, ensemble_optimizer, resolve_precision, round_bf16
+from .precision import (MasterWeightAdamW, bf16_emulated, ensemble_optimizer, precision_name, resolve_precision,
+                        round_bf16)
 
 
 class EnsembleLinear(nn.Module):
@@ -192,6 +193,7 @@ class FitReport:
     best_epoch: list
     best_holdout_mse: list
     history: list = field(default_factory=list)   # per epoch: {"epoch", "train_mse", "holdout_mse": [E]}
+    resumed_from_epoch: int = 0                     # > 0: the fit went on from a checkpoint of that epoch
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -228,13 +230,20 @@ def train_step(model: DynamicsEnsemble, opt, x: torch.Tensor, y: torch.Tensor, a
 
 
 def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig | None = None,
-                 log=None) -> FitReport:
+                 log=None, checkpoint=None, checkpoint_every: int = 1) -> FitReport:
     """Train every member on (s, a, s'), with per-member early stopping on a holdout split.
 
     Member k shuffles (and, with ``bootstrap``, resamples) its rows with a generator
     seeded by its own seed, so member k ends exactly where a one-member ensemble with
     that seed would.  The best holdout snapshot of each member is copied (not
     aliased) and restored at the end.  ``log(row)`` receives one dict per epoch.
+
+    With ``checkpoint`` (a path), the whole state of the fit (weights, optimiser, the
+    members' generators, best snapshots, early-stopping counters, history) is written
+    there atomically every ``checkpoint_every`` epochs and after the last; a call that
+    finds the file resumes after its epoch and ends bit for bit where an uninterrupted
+    fit would.  A checkpoint of another fit (data size, config, architecture or seeds)
+    is refused.  The file is left in place: the caller deletes it once the result is saved.
     """
     cfg = cfg or EnsembleFitConfig()
     for name in ("lr", "batch_size", "epochs"):
@@ -257,6 +266,11 @@ def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig |
     rows = torch.stack([train[torch.randint(n_tr, (n_tr,), generator=g).to(dev)] if cfg.bootstrap else train
                         for g in gens])                                     # (E, n_tr)
     dtype = resolve_precision(cfg.precision, dev)
+    positive(checkpoint_every, "checkpoint_every")
+    identity = _fit_identity(model, cfg, n, precision_name(dtype, dev), (s, a, s_next)) if checkpoint is not None else ""
+    saved = _load_fit_checkpoint(checkpoint, identity) if checkpoint is not None else None
+    if saved is not None:     # before the optimiser: MasterWeightAdamW copies the weights it finds
+        model.load_state_dict(saved["model"])
     opt = ensemble_optimizer(model, cfg.lr, cfg.weight_decay, dtype, cfg.master_weights)
     best = [float("inf")] * E
     best_epoch = [0] * E
@@ -264,10 +278,21 @@ def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig |
     stale = torch.zeros(E, dtype=torch.long)
     active = torch.ones(E, dtype=torch.bool, device=dev)
     report = FitReport(best_epoch, best)
-    epochs = range(1, int(cfg.epochs) + 1)
+    start = 0
+    if saved is not None:
+        opt.load_state_dict(saved["optimizer"])
+        for g, state in zip(gens, saved["generators"]):
+            g.set_state(state)
+        best[:], best_epoch[:] = [float(x) for x in saved["best"]], [int(x) for x in saved["best_epoch"]]
+        snapshot = [[t.to(dev) for t in member] for member in saved["snapshot"]]
+        stale.copy_(saved["stale"])
+        active.copy_(saved["active"].to(dev))
+        report.history[:] = saved["history"]
+        start = report.resumed_from_epoch = int(saved["epoch"])
+    epochs = range(start + 1, int(cfg.epochs) + 1) if active.any() else range(0)
     if cfg.progress:
         from tqdm.auto import tqdm
-        epochs = tqdm(epochs, desc="ensemble")
+        epochs = tqdm(epochs, desc="ensemble", initial=start, total=int(cfg.epochs))
     for epoch in epochs:
         order = torch.stack([rows[k][torch.randperm(n_tr, generator=gens[k]).to(dev)] for k in range(E)])
         tr_loss, tr_count = torch.zeros(E, device=dev), 0
@@ -292,15 +317,58 @@ def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig |
         row = {"epoch": epoch, "train_mse": (tr_loss / tr_count).cpu().tolist(),
                "holdout_mse": hold_mse.tolist(), "active": active.cpu().tolist()}
         report.history.append(row)
+        done = epoch == int(cfg.epochs) or not active.any()
+        if checkpoint is not None and (epoch % checkpoint_every == 0 or done):
+            _save_fit_checkpoint(checkpoint, identity, epoch, model, opt, gens, best, best_epoch, snapshot,
+                                 stale, active, report.history)
         if log is not None:
             log(row)
-        if not active.any():
+        if done:
             break
     with torch.no_grad():
         for k in range(E):
             for p, saved in zip(model.parameters(), snapshot[k]):
                 p[k].copy_(saved)
     return report
+
+
+def _fit_identity(model: DynamicsEnsemble, cfg: EnsembleFitConfig, n: int, precision: str, data) -> str:
+    """What a checkpoint must match to be resumed: the fit's settings (progress aside) and the
+    precision they resolved to, the data (its size and float64 column sums, a cheap fingerprint) and
+    the architecture with its member seeds."""
+    import json
+    fit = {k: v for k, v in asdict(cfg).items() if k != "progress"}
+    sums = [x.double().sum(dim=0).cpu().tolist() for x in data]
+    return json.dumps({"fit": fit, "precision": precision, "n": n, "data_sums": sums,
+                       "architecture": model.config()}, sort_keys=True)
+
+
+def _save_fit_checkpoint(path, identity, epoch, model, opt, gens, best, best_epoch, snapshot, stale, active,
+                         history) -> None:
+    from ..io import atomic_torch_save
+    atomic_torch_save({"identity": identity, "epoch": epoch, "model": model.state_dict(),
+                       "optimizer": opt.state_dict(), "generators": [g.get_state() for g in gens],
+                       "best": list(best), "best_epoch": list(best_epoch), "snapshot": snapshot,
+                       "stale": stale.clone(), "active": active.cpu().clone(), "history": list(history)}, path)
+
+
+def _load_fit_checkpoint(path, identity: str):
+    """The checkpoint's contents, None if there is none; refused if it belongs to another fit."""
+    from pathlib import Path
+    from ..io import FileCheckError, load_torch
+    path = Path(path)
+    if not path.exists():
+        return None
+    saved = load_torch(path, "ensemble fit checkpoint", "delete it to fit from the start")
+    keys = ("identity", "epoch", "model", "optimizer", "generators", "best", "best_epoch", "snapshot",
+            "stale", "active", "history")
+    missing = [k for k in keys if k not in saved]
+    if missing:
+        raise FileCheckError(f"ensemble fit checkpoint {path} lacks {missing}; delete it to fit from the start")
+    if saved["identity"] != identity:
+        raise FileCheckError(f"ensemble fit checkpoint {path} belongs to another fit (its settings, data size or "
+                             f"architecture differ: {saved['identity']:.200} ...); delete it or pass another path")
+    return saved
 
 
 def holdout_mse(model: DynamicsEnsemble, s, a, s_next) -> np.ndarray:

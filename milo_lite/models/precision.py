@@ -202,6 +202,26 @@ class MasterWeightAdamW:
         for w in self.work + self.out:
             w.grad = None
 
+    def state_dict(self) -> dict:
+        """The step count and moments (tensors and ints: saveable for ``weights_only`` loading);
+        the master weights are the model's and the working copies their bfloat16 casts."""
+        return {"t": self.t, "m": [x.clone() for x in self.m], "v": [x.clone() for x in self.v]}
+
+    @torch.no_grad()
+    def load_state_dict(self, state: dict) -> None:
+        """Restore :meth:`state_dict`'s output; the working copies are recast from the model's
+        (restored) float32 weights, which is what every step leaves them at."""
+        for name, mine in (("m", self.m), ("v", self.v)):
+            got = state[name]
+            if len(got) != len(mine) or any(g.shape != x.shape for g, x in zip(got, mine)):
+                raise ValueError(f"MasterWeightAdamW state: {name!r} holds shapes {[tuple(g.shape) for g in got]}, "
+                                 f"expected {[tuple(x.shape) for x in mine]}")
+            for x, g in zip(mine, got):
+                x.copy_(g)
+        self.t = int(state["t"])
+        for w, p in zip(self.work, self.master):
+            w.copy_(p)
+
     @torch.no_grad()
     def step(self) -> None:
         self.t += 1

@@ -479,6 +479,9 @@ def test_offline_rl_charges_the_simulators_reward_and_no_expert_data_reaches_its
 
     pol_rl, loop = final_policy("rl", prep["expert"])
     assert loop.cfg.lambda_penalty == mx.RL_LAMBDA == 0.5 and loop.cfg.cost_clip == "none"
+    # a variant's lambda (--lambda-penalty) reaches offline RL as it reaches MILO, not the default
+    for method in ("rl", "milo"):
+        assert mx.milo_config("Hopper", replace(cfg, lambda_penalty=0.1), 0, True, rl=mx.is_rl(method)).lambda_penalty == 0.1
     assert loop.env.max_state_norm == pytest.approx(2 * float(prep["offline"]["s"].norm(dim=-1).max()))
     batch, reward, bc_coef = seen[0]
     m = batch.mask.bool()

@@ -312,11 +312,11 @@ def paper_score(task: str, method: str, variant: str = "main"):
 
 
 def penalty_weight(task: str, cfg: ReproConfig, method: str = "milo") -> float:
-    """The lambda of the cost (1 - lambda) f + lambda b: for imitation the config's, or the paper's
-    for the task; for offline RL ``RL_LAMBDA``."""
-    if is_rl(method):
-        return RL_LAMBDA
-    return PAPER_LAMBDA[get_task(task).name] if cfg.lambda_penalty is None else cfg.lambda_penalty
+    """The lambda of the cost (1 - lambda) f + lambda b: the config's where it sets one, else the
+    paper's for the task (imitation) or ``RL_LAMBDA`` (offline RL, c in the place of f)."""
+    if cfg.lambda_penalty is not None:
+        return cfg.lambda_penalty
+    return RL_LAMBDA if is_rl(method) else PAPER_LAMBDA[get_task(task).name]
 
 
 def is_rl(method: str) -> bool:

@@ -154,7 +154,7 @@ def learning_curves(by_task: dict, milo_methods=("milo",), baselines=BASELINES, 
         ax.set_xlabel("MILO iteration")
         ax.set_ylim(bottom=min(-0.05, ax.get_ylim()[0]))
     axes[0][0].set_ylabel("return / expert return")
-    handles, labels = {}, []
+    handles = {}
     for ax in axes[0]:   # one legend for all panels, below them
         for h, lab in zip(*ax.get_legend_handles_labels()):
             handles.setdefault(lab, h)
@@ -191,10 +191,12 @@ def variant_curves(panels: dict):
     return fig
 
 
-def score_bars(by_task: dict, methods=("milo",) + BASELINES, paper: dict | None = None):
+def score_bars(by_task: dict, methods=("milo",) + BASELINES, paper: dict | None = None,
+               behaviour: dict | None = None, width: float = 5.6):
     """Final normalised scores per task and method (mean, one std over seeds, the seeds as points);
-    the paper's MILO score as a black tick where given."""
-    fig, ax = style.subplots(width=5.6, height=2.3)
+    the paper's MILO score as a black tick where given, and ``behaviour`` ({task: the data policy's
+    return over the expert's}) as a dashed grey line across the task's bars."""
+    fig, ax = style.subplots(width=width, height=2.3)
     tasks = list(by_task)
     x = np.arange(len(tasks))
     wdt = 0.8 / len(methods)
@@ -210,6 +212,9 @@ def score_bars(by_task: dict, methods=("milo",) + BASELINES, paper: dict | None 
             if paper and m == "milo" and t in paper:
                 ax.plot([xi - wdt / 2, xi + wdt / 2], [paper[t]] * 2, "k-", lw=2,
                         label="paper (MILO)" if i == 0 else None)
+    for j, (i, t) in enumerate((i, t) for i, t in enumerate(tasks) if t in (behaviour or {})):
+        ax.plot([x[i] - 0.45, x[i] + 0.45], [behaviour[t]] * 2, ls="--", lw=1.2, color=style.color("behaviour"),
+                label=style.label("behaviour") if j == 0 else None)
     ax.axhline(1.0, color="k", ls=":", lw=0.8)
     ax.set_xticks(x, tasks)
     ax.set_ylabel("return / expert return")

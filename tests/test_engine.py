@@ -440,7 +440,15 @@ def test_datasets_are_deterministic_and_validated(tmp_path):
         assert d1["offline"][k].tobytes() == d2["offline"][k].tobytes()
     p = save_dataset(tmp_path / "off", d1["offline"], {"seed": 4})
     back = load_dataset(p, "offline", 2, 1)
-    assert np.array_equal(back["s"], d1["offline"]["s"]) and back["meta"] == {"seed": 4}
+    assert np.array_equal(back["s"], d1["offline"]["s"]) and back["meta"]["seed"] == 4
+    assert back["meta"]["n_transitions"] == 500
+    # the sidecar vouches for the bytes: one flipped value is caught by the digest (MuJoCo's format)
+    changed = {k: back[k].copy() for k in ("s", "a", "s_next")}
+    changed["a"][3, 0] += 1.0
+    np.savez(p, **changed)
+    with pytest.raises(ValueError, match="'a' does not match the sha256"):
+        load_dataset(p, "offline", 2, 1)
+    assert load_dataset(p, "offline", 2, 1, check_digest=False)["a"][3, 0] == changed["a"][3, 0]
     with pytest.raises(ValueError, match="field 'a' has shape"):
         load_dataset(p, "offline", 2, 3)
     bad = dict(d1["offline"])

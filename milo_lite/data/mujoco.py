@@ -20,19 +20,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from .datasets import DatasetError, array_digest, read_arrays, write_arrays  # noqa: F401 (array_digest: part of this module's API)
 from .policies import DataPolicy
 from ..envs.mujoco import get_task, make
 from ..checks import integer
 from ..parallel import map_jobs
-from ..io import MAX_ROWS, MAX_SEED, FileCheckError, file_lock, read_json, save_npz_atomic, write_json_atomic
+from ..io import MAX_ROWS, MAX_SEED, file_lock, read_json
 
 FLOAT_FIELDS = ("s", "a", "s_next", "r")
 BOOL_FIELDS = ("terminated", "truncated")
 FIELDS = FLOAT_FIELDS + BOOL_FIELDS
-
-
-class DatasetError(ValueError):
-    """A dataset file that does not match what its task and sidecar say."""
 
 
 def _episode_seeds(seed: int, index: int) -> tuple[int, np.random.Generator]:
@@ -138,27 +135,10 @@ def collect(task: str, policy: DataPolicy, seed: int, *, n_transitions: int | No
     return out
 
 
-def array_digest(arrays: dict) -> dict:
-    """sha256 of each array's bytes (with dtype and shape): what 'byte-identical' is checked on."""
-    out = {}
-    for k in sorted(arrays):
-        x = np.ascontiguousarray(arrays[k])
-        h = hashlib.sha256(f"{x.dtype.str}{x.shape}".encode())
-        h.update(x.tobytes())
-        out[k] = h.hexdigest()
-    return out
-
-
 def save(path, arrays: dict, meta: dict) -> Path:
-    """PATH.npz (no pickle) and PATH.json, each written atomically; the sidecar gets the digests.
-    (A kill between the two leaves a sidecar whose digests do not match: ``load`` refuses the pair
-    and ``make_datasets`` makes it again.)"""
-    path = Path(path).with_suffix("")
-    data = {f: arrays[f] for f in FIELDS}
-    save_npz_atomic(path.with_suffix(".npz"), data)
-    write_json_atomic(path.with_suffix(".json"), {**meta, "n_transitions": int(len(data["s"])),
-                                                  "sha256": array_digest(data)})
-    return path.with_suffix(".npz")
+    """PATH.npz (no pickle) and PATH.json, each written atomically; the sidecar gets the row count
+    and the digests (:func:`milo_lite.data.datasets.write_arrays`)."""
+    return write_arrays(path, {f: arrays[f] for f in FIELDS}, meta)
 
 
 def validate(data: dict, task: str, where="dataset") -> int:
@@ -212,40 +192,11 @@ def load(path, task: str, check_digest: bool = True) -> dict:
     arrays must match them; ``check_digest=False`` is the explicit opt-out (for a file edited on
     purpose), and skips only the digests."""
     spec = get_task(task)
-    npz = Path(path).with_suffix(".npz")
-    if not npz.exists():
-        raise FileNotFoundError(f"dataset {npz} does not exist (make it with data_scripts/make_datasets.py)")
-    try:
-        with np.load(npz, allow_pickle=False) as z:
-            data = {k: z[k] for k in z.files}
-    except (ValueError, OSError, EOFError) as e:  # truncated or not a zip
-        raise DatasetError(f"{npz}: cannot be read as npz ({type(e).__name__}: {e})") from None
-    except Exception as e:  # zipfile.BadZipFile, CRC errors in a damaged member
-        raise DatasetError(f"{npz}: damaged file ({type(e).__name__}: {e})") from None
-    n = validate(data, spec.name, str(npz))
-    side = npz.with_suffix(".json")
-    fix = "make it again with data_scripts/make_datasets.py"
-    try:
-        meta = read_json(side, "dataset sidecar", fix)
-    except FileNotFoundError:
-        raise DatasetError(f"{npz}: its sidecar {side.name} is missing, so nothing vouches for the arrays; "
-                           f"{fix}") from None
-    except FileCheckError as e:
-        raise DatasetError(str(e)) from None
+    data = read_arrays(path, "make it again with data_scripts/make_datasets.py",
+                       lambda d, where: validate(d, spec.name, where), check_digest)
+    meta = data["meta"]
     if meta.get("task", spec.name) != spec.name:
-        raise DatasetError(f"{side}: task is {meta['task']!r}, expected {spec.name!r}")
-    if "n_transitions" in meta and meta["n_transitions"] != n:
-        raise DatasetError(f"{side}: n_transitions is {meta['n_transitions']!r}, but {npz.name} has {n} rows")
-    if check_digest:
-        digests = meta.get("sha256")
-        if not isinstance(digests, dict):
-            raise DatasetError(f"{side}: no sha256 digests (field 'sha256'), so the arrays cannot be checked; "
-                               f"{fix}, or load with check_digest=False")
-        got = array_digest({f: data[f] for f in FIELDS})
-        for f in FIELDS:
-            if digests.get(f) != got[f]:
-                raise DatasetError(f"{npz}: field {f!r} does not match the sha256 in {side.name}")
-    data["meta"] = meta
+        raise DatasetError(f"{Path(path).with_suffix('.json')}: task is {meta['task']!r}, expected {spec.name!r}")
     return data
 
 

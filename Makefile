@@ -6,7 +6,7 @@ STAMP  := $(VENV)/.installed
 export MILO_PRESET ?= smoke
 export PYDEVD_DISABLE_FILE_VALIDATION = 1
 
-.PHONY: install book test test-avx2 unit notebooks book-check render-check tabular-results kernel-results offline-rl-results datasets clean
+.PHONY: install book test test-avx2 unit notebooks book-check render-check tabular-results kernel-results offline-rl-results penalty-results datasets clean
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -88,6 +88,11 @@ kernel-results: install
 # The offline-RL chapter's pendulum runs (about 20 min on 2 cores): make offline-rl-results MILO_PRESET=cpu
 offline-rl-results: install
 	$(PY) data_scripts/pendulum_offline_rl.py --preset $(MILO_PRESET) --out results/offline_rl/pendulum_$(MILO_PRESET).json
+
+# The penalty-in-practice runs (the KNR and GP chapters' MILO with its penalty kept, and MILO-GP
+# without b; about 15 min on one core): make penalty-results MILO_PRESET=cpu
+penalty-results: install
+	$(PY) data_scripts/penalty_in_practice.py --preset $(MILO_PRESET) --out results/penalty/$(MILO_PRESET).json
 
 # The MuJoCo expert pools and offline datasets of every task, from the committed policies:
 # make datasets MILO_PRESET=cpu   (1M transitions per dataset; smoke: 10 000)

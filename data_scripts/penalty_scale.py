@@ -26,6 +26,7 @@ from milo_lite.engine import mmd
 from milo_lite.experiments import mujoco as mx
 from milo_lite.engine.bc import BCConfig
 from milo_lite.engine.npg import ValueFunction
+from milo_lite.engine.penalties import penalty_share
 from milo_lite.engine.rollouts import clip_action
 from milo_lite.utils import command_line, versions
 from milo_lite.io import write_json_atomic
@@ -41,9 +42,9 @@ def cost_terms(loop, batch, lam: float, clip: str) -> dict:
     f = (phi @ w)[m]
     fc = f.clamp(-1.0, 0.0) if clip == "authors" else f
     b = batch.extra["penalty"][m]
-    ipm, pen = abs((1 - lam) * float(fc.mean())), lam * float(b.mean())
     return {"f_mean": float(f.mean()), "f_abs_mean": float(f.abs().mean()), "f_clamped_mean": float(fc.mean()),
-            "b_mean": float(b.mean()), "lambda_b": pen, "penalty_share": pen / (ipm + pen) if ipm + pen > 0 else 0.0,
+            "b_mean": float(b.mean()), "lambda_b": lam * float(b.mean()),
+            "penalty_share": penalty_share(lam, float(b.mean()), float(fc.mean())),
             "mmd": mmd.mmd(phi[m], loop.phi_expert), "bandwidth": float(loop.rff.bandwidth)}
 
 

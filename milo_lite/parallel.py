@@ -74,13 +74,32 @@ def per_seed(fn, cfg, workers: int | None = 1, desc: str | None = None, arms=Non
         out = map_jobs(fn, jobs, workers, progress=desc is not None, desc=desc)
     if arms is None:
         return out
-    merged = []
-    for i in range(len(cfg.seeds)):
+    return join_arms(*(out[k::len(arms)] for k in range(len(arms))))   # jobs run seed by seed, arms within
+
+
+def join_arms(*halves: list) -> list:
+    """Per seed, the union of the dicts of runs made apart (``per_seed(..., arms=...)`` called once
+    per group of arms, on the same seeds): what one call with every arm returns."""
+    if not halves or len({len(h) for h in halves}) != 1:
+        raise ValueError(f"join_arms needs runs of one length per group, got lengths {[len(h) for h in halves]}")
+    out = []
+    for parts in zip(*halves):
         r = {}
-        for part in out[i * len(arms):(i + 1) * len(arms)]:
+        for part in parts:
             clash = r.keys() & part.keys()
             if clash:
-                raise ValueError(f"arms of one seed return the same keys {sorted(clash)}")
+                raise ValueError(f"arms of one seed return the same keys {sorted(clash)}: one would overwrite another")
             r.update(part)
-        merged.append(r)
-    return merged
+        out.append(r)
+    return out
+
+
+def check_runs(runs: list, cfg, arms) -> list:
+    """``runs`` as an experiment's summary reads them: one per seed of ``cfg``, each holding every arm."""
+    if len(runs) != len(cfg.seeds):
+        raise ValueError(f"got runs of {len(runs)} seeds for the config's {len(cfg.seeds)} seeds {list(cfg.seeds)}")
+    missing = [a for a in arms if any(a not in r for r in runs)]
+    if missing:
+        raise ValueError(f"the runs lack the arms {missing}: join the runs of every arm (parallel.join_arms)")
+    return runs
+

@@ -7,7 +7,7 @@ import torch
 
 from milo_lite.experiments import kernel as ke
 from milo_lite.experiments import pendulum as pe
-from milo_lite.parallel import map_jobs, per_seed
+from milo_lite.parallel import check_runs, join_arms, map_jobs, per_seed
 
 
 def _tiny_kernel_cfg():
@@ -30,6 +30,9 @@ def test_workers_equal_a_one_thread_serial_loop(fn, arms):
     # JSON text: the curves hold NaN between evaluations, and NaN != NaN
     assert json.dumps(pooled, sort_keys=True) == json.dumps(serial, sort_keys=True)
     assert json.dumps(alone) == json.dumps(serial[1])
+    # the chapters run the arms in cells of their own: the halves joined are the whole
+    halves = join_arms(*(per_seed(fn, cfg, workers=2, arms=(arm,)) for arm in arms))
+    assert json.dumps(halves, sort_keys=True) == json.dumps(serial, sort_keys=True)
     assert serial[0]["bc"] != serial[1]["bc"]   # the seeds differ
     assert set(fn(cfg, 0, arms[1])) == {arms[1]}   # the second arm runs only its MILO
     with pytest.raises(ValueError, match="arm"):
@@ -40,6 +43,22 @@ def test_arms_that_return_the_same_key_are_refused():
     cfg = _tiny_kernel_cfg()
     with pytest.raises(ValueError, match="same keys"):
         per_seed(_same_key, cfg, workers=1, arms=("a", "b"))
+
+
+def test_joined_runs_are_checked():
+    cfg = _tiny_kernel_cfg()
+    a, b = [{"milo": 1, "bc": 0}, {"milo": 2, "bc": 0}], [{"milo_no_penalty": 3}, {"milo_no_penalty": 4}]
+    assert join_arms(a, b)[1] == {"milo": 2, "bc": 0, "milo_no_penalty": 4}
+    with pytest.raises(ValueError, match="same keys"):
+        join_arms(a, a)
+    with pytest.raises(ValueError, match="one length"):
+        join_arms(a, b[:1])
+    with pytest.raises(ValueError, match="lack the arms.*milo_no_penalty"):
+        check_runs(a, cfg, ke.KNR_ARMS)
+    with pytest.raises(ValueError, match="2 seeds"):
+        check_runs(join_arms(a, b)[:1], cfg, ke.KNR_ARMS)
+    with pytest.raises(ValueError, match="lack the arms"):
+        ke.knr_experiments(cfg, sweeps=False, runs=a)
 
 
 def _same_key(cfg, seed, arm):

@@ -74,3 +74,26 @@ class SigmaPenalty:
 
     def __call__(self, s, a) -> torch.Tensor:
         return self.from_sigma(self.model.sigma(s, a))
+
+
+def penalty_share(lam: float, b_mean: float, f_mean: float) -> float:
+    """lambda b's part of the size of the charge, lambda b / (|(1 - lambda) f| + lambda b), with b and
+    f means (of the rollouts' steps, or the MMD for f): 0 where the penalty adds nothing, 1 where it
+    is all of it (0 for a charge of size 0)."""
+    pen, ipm = lam * b_mean, abs((1 - lam) * f_mean)
+    return pen / (pen + ipm) if pen + ipm > 0 else 0.0
+
+
+def loop_penalty_terms(history: list, lam: float, last: int = 10) -> dict:
+    """A MILO loop's penalty against its imitation term over its last ``last`` iterations. With a
+    unit-norm w, E_pi[f] - E_e[f] is the MMD, so the loop minimises (1 - lambda) MMD + lambda E_pi[b];
+    returned: the mean b of its rollouts, the logged MMD, and lambda b's share of that objective,
+    lambda b / ((1 - lambda) MMD + lambda b) (for a run without b: the share it would have had)."""
+    if not 0 <= lam < 1:
+        raise ValueError(f"lambda must lie in [0, 1), got {lam}")
+    rows = history[-last:]
+    if not rows:
+        raise ValueError("the loop's history is empty")
+    b = float(np.mean([r["mean_penalty"] for r in rows]))
+    gap = float(np.mean([r["mmd"] for r in rows]))
+    return {"b": b, "mmd": gap, "lambda": lam, "share": penalty_share(lam, b, gap), "iterations": len(rows)}

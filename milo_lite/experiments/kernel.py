@@ -25,9 +25,10 @@ from ..models.knr import KNRModel
 from ..envs.pendulum import TASKS, Pendulum, uniform_box
 from ..data.pendulum import load_policies, make_datasets
 from .pendulum import run_bc, run_milo
-from ..parallel import in_arm, per_seed
+from ..parallel import check_runs, in_arm, per_seed
 from ..presets import get_preset
 from .. import stats
+from ..engine.penalties import loop_penalty_terms
 from ..engine.rollouts import CalibratedModelEnv, rollout
 
 DATA = Path(__file__).resolve().parents[2] / "data"   # the repository's data/
@@ -275,16 +276,25 @@ def _knr_seed(cfg: KernelConfig, seed: int, arm: str | None = None) -> dict:
     return r
 
 
-def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None, workers: int = 1) -> dict:
+def knr_runs(cfg: KernelConfig, arms=KNR_ARMS, workers: int | None = 1) -> list:
+    """The KNR comparison's per-seed runs of ``arms`` (one job per seed and arm, in ``workers``
+    processes). Halves run apart and joined with :func:`parallel.join_arms` equal the whole."""
+    return per_seed(_knr_seed, cfg, workers, "KNR runs", arms=tuple(arms))
+
+
+def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None, workers: int = 1,
+                    runs: list | None = None) -> dict:
     """MILO (KNR) with and without the penalty vs BC on the torque-limited pendulum, per seed (in
-    ``workers`` processes); then calibration, Err_o and (``sweeps``) the n_e / behaviour sweeps."""
+    ``workers`` processes, or ``runs``: :func:`knr_runs` of both arms, made beforehand); then
+    calibration, Err_o and (``sweeps``) the n_e / behaviour sweeps."""
     task = "pendulum"
     out = {"bc": [], "milo": [], "milo_no_penalty": [], "curves": {"milo": [], "milo_no_penalty": []},
            "mean_penalty": {"milo": [], "milo_no_penalty": []}, "model_return": {"milo": [], "milo_no_penalty": []},
            "share_beyond_limit": {"milo": [], "milo_no_penalty": []},
            "expert": [], "behaviour": []}
     rcn, share_beyond, beta_theory = [], [], []
-    for seed, r in zip(cfg.seeds, per_seed(_knr_seed, cfg, workers, "KNR runs", arms=KNR_ARMS)):
+    runs = knr_runs(cfg, KNR_ARMS, workers) if runs is None else check_runs(runs, cfg, KNR_ARMS)
+    for seed, r in zip(cfg.seeds, runs):
         beta_theory.append(r["beta"])
         rcn.append(r["rcn"])
         share_beyond.append(r["share_beyond"])
@@ -422,7 +432,7 @@ def gp_experiments(cfg: KernelConfig, progress=None, workers: int = 1, parts=("c
         raise ValueError(f"parts must be among 'compare', 'information', 'calibration', got {sorted(unknown)}")
     res = {}
     if "compare" in parts:
-        res.update(_gp_compare(cfg, progress, workers))
+        res.update(gp_compare(cfg, gp_runs(cfg, GP_ARMS, workers), progress))
     if "information" in parts:
         res.update(gp_information(task, gcfg))
     if "calibration" in parts:
@@ -430,11 +440,20 @@ def gp_experiments(cfg: KernelConfig, progress=None, workers: int = 1, parts=("c
     return res
 
 
-def _gp_compare(cfg: KernelConfig, progress=None, workers: int = 1) -> dict:
+def gp_runs(cfg: KernelConfig, arms=GP_ARMS, workers: int | None = 1) -> list:
+    """The GP comparison's per-seed runs of ``arms`` (one job per seed and arm, in ``workers``
+    processes). Halves run apart and joined with :func:`parallel.join_arms` equal the whole."""
+    return per_seed(_gp_seed, cfg, workers, "GP runs", arms=tuple(arms))
+
+
+def gp_compare(cfg: KernelConfig, runs: list, progress=None) -> dict:
+    """The GP comparison's summary (MILO with the GP and with the KNR, BC, the models' errors) from
+    :func:`gp_runs` of both arms."""
+    check_runs(runs, cfg, GP_ARMS)
     out = {"bc": [], "milo_gp": [], "milo_knr": [], "curves": {"milo_gp": [], "milo_knr": []}, "expert": [],
            "behaviour": [], "model_error": {"gp": [], "knr": []}, "model_return": {"milo_gp": [], "milo_knr": []}}
     kernels = []
-    for seed, r in zip(cfg.seeds, per_seed(_gp_seed, cfg, workers, "GP runs", arms=GP_ARMS)):
+    for seed, r in zip(cfg.seeds, runs):
         kernels.append(r["lengthscales"])
         out["model_error"]["gp"].append(r["error_gp"])
         out["model_error"]["knr"].append(r["error_knr"])
@@ -565,6 +584,57 @@ def offline_rl_experiments(cfg: KernelConfig, workers: int | None = 1) -> dict:
     the continuous counterpart of the tabular offline-RL chapter, on the data, seeds and loop of the
     GP chapter's MILO comparison."""
     return offline_rl_summary(cfg, offline_rl_runs(cfg, cfg.seeds, workers))
+
+
+# the penalty in practice ---------------------------------------------------------------------
+PENALTY_ARMS = ("knr", "gp", "gp_no_penalty")
+"""MILO with the KNR chapter's model and data; with the GP chapter's exact GP and data, with and
+without b (the GP's penalty ablation)."""
+
+
+def _penalty_seed(cfg: KernelConfig, seed: int, arm: str) -> dict:
+    """One seed and arm of the penalty study: MILO's final true return and curve, and its penalty
+    against its MMD over the last iterations (:func:`loop_penalty_terms`). The KNR arm is the KNR
+    chapter's MILO (its data, model and loop: the same run as its comparison's), the GP arms the GP
+    chapter's MILO-GP and the same run without b."""
+    if arm not in PENALTY_ARMS:
+        raise ValueError(f"arm must be one of {PENALTY_ARMS}, got {arm!r}")
+    if arm == "knr":
+        run_cfg = cfg
+        d = make_data("pendulum", cfg, seed)
+        model = fit_knr(d["env"], d["offline"], cfg)
+    else:
+        run_cfg = replace(cfg, torque_limit=2.0)
+        d = make_data("pendulum_nonknr", run_cfg, seed, n_offline=cfg.gp_n_offline)
+        model = fit_gp(d["env"], d["offline"], run_cfg, seed)
+    use_penalty = arm != "gp_no_penalty"
+    h = run_milo(d, run_cfg, seed, use_penalty, model=model)
+    return {arm: {"final": h[-1]["true_return"], "curve": [x["true_return"] for x in h],
+                  **loop_penalty_terms(h, run_cfg.lambda_penalty)},
+            f"{arm}_references": {"expert": d["returns"]["expert"], "behaviour": d["returns"]["behaviour"]}}
+
+
+def penalty_runs(cfg: KernelConfig, seeds, workers: int | None = 1) -> list:
+    """:func:`_penalty_seed`'s arms for each of ``seeds``, one job per seed and arm, merged per seed."""
+    return per_seed(_penalty_seed, replace(cfg, seeds=list(seeds)), workers, "penalty runs", arms=PENALTY_ARMS)
+
+
+def penalty_summary(cfg: KernelConfig, runs: list) -> dict:
+    """Mean and sample std over seeds of each arm's final return, b, f and share."""
+    res = {}
+    for arm in PENALTY_ARMS:
+        res[arm] = mean_std([r[arm]["final"] for r in runs])
+        for k in ("b", "mmd", "share"):
+            res[arm][k] = mean_std([r[arm][k] for r in runs])
+        res[arm]["lambda"] = runs[0][arm]["lambda"]
+        res[arm]["curves"] = [r[arm]["curve"] for r in runs]
+    res["references"] = {arm: {k: mean_std([r[f"{arm}_references"][k] for r in runs]) for k in ("expert", "behaviour")}
+                         for arm in ("knr", "gp")}
+    res["eval_iterations"] = [i for i in range(1, cfg.iterations + 1) if i % cfg.eval_every == 0 or i == cfg.iterations]
+    res["terms"] = ("over the last 10 iterations: b the mean penalty of the rollouts, mmd the MMD to the expert "
+                    "pairs, share = lambda b / ((1 - lambda) mmd + lambda b), the penalty's part of the objective")
+    res["score"] = "true return of the last iterate (higher is better)"
+    return res
 
 
 def run_all(cfg: KernelConfig, progress=None) -> dict:

@@ -16,7 +16,7 @@ from ..engine.npg import NPGConfig, PGConfig, ValueFunction
 from ..engine.penalties import max_pairwise_discrepancy
 from ..envs.pendulum import Pendulum, PendulumFeatures, cost_input, uniform_box
 from ..data.pendulum import evaluate_policy, load_policies, make_datasets, new_policy
-from ..parallel import in_arm, per_seed
+from ..parallel import check_runs, in_arm, per_seed
 from ..presets import get_preset
 
 POLICY_DIR = Path(__file__).resolve().parents[2] / "data" / "pendulum"   # the repository's data/
@@ -142,11 +142,18 @@ def _seed_runs(cfg: PendulumMiloConfig, seed: int, arm: str | None = None, prep:
     return r
 
 
-def run_all(cfg: PendulumMiloConfig, workers: int = 1, preps: list | None = None) -> dict:
-    """:func:`_seed_runs` for every seed of ``cfg``, in ``workers`` processes (one job per seed and
-    arm, one torch thread each, the same numbers as a one-thread serial loop; 1: a loop in this
-    process), with a progress bar; ``preps`` (:func:`prepare_all`) saves each job its own fit."""
-    runs = per_seed(_seed_runs, cfg, workers, "MILO runs", arms=ARMS, shared=preps)
+def seed_runs(cfg: PendulumMiloConfig, arms=ARMS, workers: int | None = 1, preps: list | None = None) -> list:
+    """:func:`_seed_runs` of ``arms`` for every seed of ``cfg``, in ``workers`` processes (one job per
+    seed and arm, one torch thread each, the same numbers as a one-thread serial loop; 1: a loop in
+    this process), with a progress bar; ``preps`` (:func:`prepare_all`) saves each job its own fit.
+    Halves run apart and joined with :func:`parallel.join_arms` equal the whole."""
+    return per_seed(_seed_runs, cfg, workers, "MILO runs", arms=tuple(arms), shared=preps)
+
+
+def run_all(cfg: PendulumMiloConfig, workers: int = 1, preps: list | None = None, runs: list | None = None) -> dict:
+    """BC, MILO's curves with and without the penalty and the reference returns over the seeds:
+    :func:`seed_runs` of both arms, or ``runs`` made so beforehand."""
+    runs = seed_runs(cfg, ARMS, workers, preps) if runs is None else check_runs(runs, cfg, ARMS)
     keys = ("bc_expert", "bc_offline_expert", "milo", "milo_no_penalty", "expert", "behaviour")
     out = {k: [r[k] for r in runs] for k in keys}
     out["iterations"] = list(range(1, cfg.iterations + 1))

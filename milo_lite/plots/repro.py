@@ -11,6 +11,7 @@ import numpy as np
 
 from . import style
 from ..data.policies import load_policies
+from ..engine import penalties
 from ..envs.mujoco import TASKS
 from ..experiments.mujoco import METHODS, read_result
 from ..stats import sample_std
@@ -221,3 +222,16 @@ def score_bars(by_task: dict, methods=("milo",) + BASELINES, paper: dict | None 
     ax.legend(loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.tight_layout()
     return fig
+
+
+def penalty_terms(runs: list, last: int = 10) -> list:
+    """Per MILO run (with b): over its last ``last`` iterations the mean penalty b, the mean f charged
+    beside it (clamped as the run clamped it; recovered from the logged cost (1 - lambda) f +
+    lambda b) and lambda b's share of the charge, :func:`milo_lite.engine.penalties.penalty_share`."""
+    out = []
+    for r in runs:
+        lam, rows = r["lambda_penalty"], r["curve"][-last:]
+        b = float(np.mean([c["mean_penalty"] for c in rows]))
+        f = (float(np.mean([c["mean_cost"] for c in rows])) - lam * b) / (1 - lam)
+        out.append({"b": b, "f": f, "lambda": lam, "share": penalties.penalty_share(lam, b, f)})
+    return out

@@ -221,6 +221,20 @@ def partial_coverage(cfg: TabularConfig, n_o: int | None = None, n_e: int | None
     return out
 
 
+def penalty_shares(cfg: TabularConfig, seeds=None) -> list:
+    """Per seed of the partial-coverage problem: E_d[b]'s share of MILO's optimal objective
+    E_d[b] + sum (d - d_e)_+ (eq. (1), with d the LP policy's occupancy in the model), the tabular
+    counterpart of lambda b's share of the practical loop's charge."""
+    from ..engine.penalties import penalty_share
+    out = []
+    for seed in cfg.seeds if seeds is None else seeds:
+        pb = make_problem(seed, n_good=cfg.pc_n_good, H=cfg.pc_H, n_e=cfg.pc_n_e, n_o=cfg.pc_n_o, lam=cfg.lam,
+                          delta=cfg.delta, detour=True, p_expert=cfg.pc_p_expert, sigma_form=cfg.sigma_form)
+        d = occupancy(pb.model_mdp, fit_policy(pb, "milo")).mean(axis=0)
+        out.append(penalty_share(0.5, float((d * pb.b).sum()), float(np.clip(d - pb.d_e, 0, None).sum())))
+    return out
+
+
 def _sweep_point(cfg: TabularConfig, seed: int, n_o: int, p_expert: float) -> tuple:
     pb = make_problem(seed, n_good=cfg.cs_n_good, H=cfg.cs_H, n_e=cfg.cs_n_e, n_o=n_o,
                       lam=cfg.lam, delta=cfg.delta, detour=True, p_expert=p_expert,

@@ -1,0 +1,86 @@
+"""The penalty in practice: the share of lambda b in MILO's objective, the kernel chapters' runs
+with their penalty kept, and the script at a tiny budget."""
+import json
+
+import pytest
+import torch
+
+from milo_lite.engine import mmd
+from milo_lite.engine.penalties import loop_penalty_terms, penalty_share
+from milo_lite.experiments import kernel as ke
+
+TINY = ke.KernelConfig(seeds=[0], iterations=2, eval_every=1, eval_episodes=3, gp_n_offline=150,
+                       gp_hyper_points=60, rollouts_per_iter=8)
+
+
+def test_with_a_unit_norm_w_the_imitation_term_is_the_mmd():
+    """E_pi[f] - E_e[f] with the maximising unit-norm w equals the logged MMD, which is why the
+    share compares lambda b with (1 - lambda) MMD."""
+    g = torch.Generator().manual_seed(0)
+    phi_pi, phi_e = torch.randn(300, 16, generator=g) + 0.3, torch.randn(200, 16, generator=g)
+    w = mmd.discriminator(phi_pi, phi_e, normalize=True)
+    gap = float((phi_pi @ w).mean() - (phi_e @ w).mean())
+    assert gap == pytest.approx(mmd.mmd(phi_pi, phi_e), rel=1e-5)
+    assert gap == pytest.approx(float((phi_pi.mean(0) - phi_e.mean(0)).norm()), rel=1e-5)
+
+
+def test_the_share_by_hand():
+    assert penalty_share(0.5, 1.0, 1.0) == 0.5
+    assert penalty_share(0.25, 0.3, -0.2) == pytest.approx(0.075 / (0.075 + 0.15))
+    assert penalty_share(0.0, 5.0, 1.0) == 0.0 and penalty_share(0.5, 0.0, 0.0) == 0.0
+    hist = [{"mean_penalty": b, "mmd": m, "mean_cost": 9.0} for b, m in ((9.0, 9.0), (0.2, 0.1), (0.4, 0.3))]
+    t = loop_penalty_terms(hist, 0.5, last=2)             # the first row is left out
+    assert (t["b"], t["mmd"], t["iterations"]) == (pytest.approx(0.3), pytest.approx(0.2), 2)
+    assert t["share"] == pytest.approx(0.15 / (0.15 + 0.1))
+    with pytest.raises(ValueError, match="lambda"):
+        loop_penalty_terms(hist, 1.0)
+    with pytest.raises(ValueError, match="empty"):
+        loop_penalty_terms([], 0.5)
+    with pytest.raises(ValueError, match="arm"):
+        ke._penalty_seed(TINY, 0, "milo")
+
+
+def test_the_script_keeps_the_kernel_chapters_runs_and_their_penalty(data_script, monkeypatch, tmp_path):
+    """The KNR arm is the KNR chapter's MILO run and the GP arm the GP chapter's, to the last bit;
+    without b the GP run differs; the file holds what a result file must."""
+    sc = data_script("penalty_in_practice")
+    monkeypatch.setattr(sc.ke, "config_for_preset", lambda preset: TINY)
+    out = tmp_path / "p.json"
+    assert sc.main(["--preset", "smoke", "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    r = json.loads(out.read_text())
+    for key in ("preset", "command", "seeds", "wall_time_s", "config", "cpu", "versions"):
+        assert key in r, key
+    p = r["penalty"]
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)          # as the script's jobs
+    try:
+        knr = ke._knr_seed(TINY, 0, "milo")["milo"]["final"]
+        gp = ke._gp_seed(TINY, 0, "milo_gp")["milo_gp"]["final"]
+    finally:
+        torch.set_num_threads(before)
+    assert p["knr"]["values"] == [knr] and p["gp"]["values"] == [gp]
+    assert p["gp_no_penalty"]["values"] != p["gp"]["values"]
+    for arm in ke.PENALTY_ARMS:
+        assert 0 < p[arm]["share"]["mean"] < 1 and p[arm]["lambda"] == TINY.lambda_penalty
+    assert not (tmp_path / "p.json.partial.json").exists()
+
+
+def test_the_tabular_share_splits_milos_optimal_objective():
+    """E_d[b] / (E_d[b] + IPM) at the LP optimum: times the objective (eq. (1), by milo_objective) it
+    gives back E_d[b] computed from the occupancy; the LP without b has a larger IPM term."""
+    import numpy as np
+    from milo_lite.tabular import experiments as ex
+    from milo_lite.tabular.mdp import occupancy
+    from milo_lite.tabular.milo import milo_objective
+    cfg = ex.config_for_preset("smoke")
+    shares = ex.penalty_shares(cfg, seeds=[0, 1])
+    for seed, share in zip([0, 1], shares):
+        pb = ex.make_problem(seed, n_good=cfg.pc_n_good, H=cfg.pc_H, n_e=cfg.pc_n_e, n_o=cfg.pc_n_o, lam=cfg.lam,
+                             delta=cfg.delta, detour=True, p_expert=cfg.pc_p_expert, sigma_form=cfg.sigma_form)
+        pi = ex.fit_policy(pb, "milo")
+        obj = milo_objective(pb.model_mdp, pi, pb.b, pb.d_e)
+        e_b = float((occupancy(pb.model_mdp, pi).mean(axis=0) * pb.b).sum())
+        assert 0 < share < 1 and share * obj == pytest.approx(e_b, rel=1e-9)
+        free = ex.fit_policy(pb, "milo_no_penalty")
+        ipm_free = milo_objective(pb.model_mdp, free, np.zeros_like(pb.b), pb.d_e)
+        assert ipm_free <= obj - e_b + 1e-9      # without b the LP matches d_e at least as closely

@@ -272,19 +272,37 @@ def test_coverage_mmd_matches_the_exact_kernel_mmd():
 
 
 def test_make_all_datasets_in_parallel_writes_the_serial_bytes(tmp_path):
-    """Two tasks in two spawned workers give the files one process writes task after task with the
-    same torch thread count (compared by the arrays' digests), and bad worker counts are refused."""
+    """Two tasks' files, one job per file in two spawned workers, are the files one process writes
+    with make_datasets task after task with the same torch thread count (compared by the arrays'
+    digests); bad worker counts and unknown file names are refused."""
     tasks = [t for t in ("Hopper", "Walker2d") if t in COMMITTED]
+    size = {"offline_size": 200, "expert_episodes": 2}
     digests = []
-    for name, workers in (("serial", 1), ("parallel", 2)):
+    for name in ("serial", "parallel"):
         data = tmp_path / name
         for t in tasks:
             shutil.copytree(ROOT / "data" / t / "policies", data / t / "policies")
             shutil.copy(ROOT / "data" / t / "policies.json", data / t / "policies.json")
-        md.make_all_datasets(tasks, "smoke", seed=0, data_dir=data, workers=workers, threads=1,
-                             offline_size=200, expert_episodes=2)
+        if name == "serial":
+            before = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                made = {t: md.make_datasets(t, "smoke", seed=0, data_dir=data, **size) for t in tasks}
+            finally:
+                torch.set_num_threads(before)
+        else:
+            made = md.make_all_datasets(tasks, "smoke", seed=0, data_dir=data, workers=2, threads=1, **size)
+        assert {t: sorted(f) for t, f in made.items()} == {t: sorted(md.STREAM) for t in tasks}
         digests.append({(t, f.stem): md.array_digest({k: md.load(f, t)[k] for k in md.FIELDS})
                         for t in tasks for f in sorted((data / t / "smoke").glob("*.npz"))})
     assert len(digests[0]) == 4 * len(tasks) and digests[0] == digests[1]
+    # one file alone: the same bytes again, reused (not rewritten) where it is already valid
+    one = tmp_path / "serial" / tasks[0] / "smoke" / "offline_random.npz"
+    stamp = one.stat().st_mtime_ns
+    assert md.make_datasets(tasks[0], "smoke", data_dir=tmp_path / "serial", names=["offline_random"],
+                            **size) == {"offline_random": one}
+    assert one.stat().st_mtime_ns == stamp
     with pytest.raises(ValueError, match="workers must be an integer"):
         md.make_all_datasets(tasks, "smoke", data_dir=tmp_path / "serial", workers=0)
+    with pytest.raises(ValueError, match="unknown dataset.*offline_expert"):
+        md.make_datasets(tasks[0], "smoke", data_dir=tmp_path / "serial", names=["offline_expert"])

@@ -231,8 +231,9 @@ def _file_sha256(path: Path) -> str:
 
 def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, offline_size: int | None = None,
                   expert_episodes: int | None = None, reuse: bool = True, progress: bool = False,
-                  command: str | None = None) -> dict[str, Path]:
-    """The expert pool and the three offline datasets of ``task`` under data/<task>/<preset>/.
+                  command: str | None = None, names=None) -> dict[str, Path]:
+    """The expert pool and the three offline datasets of ``task`` under data/<task>/<preset>/ (only
+    the files ``names``, if given: each file depends on its own policy, seed and size alone).
 
     A file whose sidecar says it was made from the same policy file, seed and size is reused
     (after validation); anything else is regenerated."""
@@ -256,25 +257,33 @@ def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, off
     n_off = OFFLINE_SIZE[preset] if offline_size is None else offline_size
     jobs = [("expert_pool", "expert", {"n_episodes": n_exp})]
     jobs += [(f"offline_{p}", p, {"n_transitions": n_off}) for p in OFFLINE_POLICIES]
+    if names is not None:
+        unknown = [n for n in names if n not in STREAM]
+        if unknown:
+            raise ValueError(f"unknown dataset(s) {unknown}; valid: {', '.join(STREAM)}")
+        jobs = [j for j in jobs if j[0] in names]
     out.mkdir(parents=True, exist_ok=True)
-    with file_lock(out / ".make_datasets"):    # two runs on one folder take turns (the second reuses)
-        return _make_files(spec, preset, seed, data_dir, out, jobs, meta_pol, cpu_path, reuse, progress, command)
+    return _make_files(spec, preset, seed, data_dir, out, jobs, meta_pol, cpu_path, reuse, progress, command)
 
 
-def _make_one(task, preset, seed, data_dir, kw):
-    return task, make_datasets(task, preset, seed, data_dir, **kw)
+def _make_one(task, preset, seed, data_dir, name, kw):
+    return task, make_datasets(task, preset, seed, data_dir, names=[name], **kw)
 
 
 def make_all_datasets(tasks, preset: str, seed: int = 0, data_dir="data", *, workers: int | None = None,
-                      threads: int = 1, **kw) -> dict:
-    """:func:`make_datasets` for several tasks, one worker process per task at a time (at most
-    ``workers``, default the cores this process may use), each with ``threads`` torch threads; returns
-    {task: {file: path}}.  Each task's files are those a serial call with the same torch thread
-    count writes, byte for byte: a task's data depend on its own seeds and policies only, and the
-    workers share nothing but the file system (each task has its own folder and lock)."""
+                      threads: int = 1, progress: bool = False, **kw) -> dict:
+    """:func:`make_datasets` for several tasks, one worker process per file at a time (at most
+    ``workers``, default the cores this process may use), each with ``threads`` torch threads, and a
+    bar over the finished files if ``progress``; returns {task: {file: path}}.  Each file is the one
+    a serial call with the same torch thread count writes, byte for byte: a file depends on its own
+    seed, policy and size only, and the workers share nothing but the file system (each file has
+    its own lock)."""
     tasks = [get_task(t).name for t in tasks]
-    jobs = [(t, preset, seed, data_dir, kw) for t in tasks]
-    return dict(map_jobs(_make_one, jobs, workers, threads=threads))
+    jobs = [(t, preset, seed, data_dir, name, kw) for t in tasks for name in STREAM]
+    out: dict = {t: {} for t in tasks}
+    for t, files in map_jobs(_make_one, jobs, workers, threads=threads, progress=progress, desc="datasets"):
+        out[t].update(files)
+    return out
 
 
 def _make_files(spec, preset, seed, data_dir, out, jobs, meta_pol, cpu_path, reuse, progress, command):
@@ -288,28 +297,37 @@ def _make_files(spec, preset, seed, data_dir, out, jobs, meta_pol, cpu_path, reu
         pol_sha = _file_sha256(data_dir / spec.name / entry["file"]) if "file" in entry else None
         key = {"task": spec.name, "policy": pname, "act": entry["act"], "policy_sha256": pol_sha,
                "file_seed": file_seed, **size, "cpu_path": cpu_path}
-        side = out / f"{fname}.json"
-        if reuse and side.exists() and (out / f"{fname}.npz").exists():
-            try:
-                old = read_json(side, "dataset sidecar")
-                if all(old.get(k) == v for k, v in key.items()):
-                    load(out / fname, spec.name)
-                    written[fname] = out / f"{fname}.npz"
-                    continue
-            except (ValueError, OSError) as e:   # damaged in any way (DatasetError, FileCheckError, ...): make it again
-                warnings.warn(f"regenerating {out / fname}: {e}")
-        t0 = time.time()
-        data = collect(spec.name, load_policy(spec.name, pname, data_dir), file_seed, progress=progress, **size)
-        rets = data["episode_returns"]
-        meta = {**key, "kind": "expert" if fname == "expert_pool" else "offline", "act": entry["act"],
-                "policy_return_mean": entry["return_mean"], "preset": preset, "seed": seed,
-                "episodes_complete": int(len(rets)),
-                "episode_return_mean": float(rets.mean()) if len(rets) else None,
-                "episode_return_std": float(rets.std()) if len(rets) else None,
-                "episode_returns": rets.tolist() if fname == "expert_pool" else None,
-                "command": command or command_line(), "wall_s": time.time() - t0, "versions": versions()}
-        written[fname] = save(out / fname, data, meta)
+        with file_lock(out / f".{fname}"):   # two makers of one file take turns (the second reuses)
+            if reuse and _reusable(out / fname, spec.name, key):
+                written[fname] = out / f"{fname}.npz"
+                continue
+            t0 = time.time()
+            data = collect(spec.name, load_policy(spec.name, pname, data_dir), file_seed, progress=progress, **size)
+            rets = data["episode_returns"]
+            meta = {**key, "kind": "expert" if fname == "expert_pool" else "offline", "act": entry["act"],
+                    "policy_return_mean": entry["return_mean"], "preset": preset, "seed": seed,
+                    "episodes_complete": int(len(rets)),
+                    "episode_return_mean": float(rets.mean()) if len(rets) else None,
+                    "episode_return_std": float(rets.std()) if len(rets) else None,
+                    "episode_returns": rets.tolist() if fname == "expert_pool" else None,
+                    "command": command or command_line(), "wall_s": time.time() - t0, "versions": versions()}
+            written[fname] = save(out / fname, data, meta)
     return written
+
+
+def _reusable(base: Path, task: str, key: dict) -> bool:
+    """Whether the dataset at ``base`` was made with ``key`` and passes :func:`load`'s checks."""
+    side = base.with_suffix(".json")
+    if not (side.exists() and base.with_suffix(".npz").exists()):
+        return False
+    try:
+        old = read_json(side, "dataset sidecar")
+        if all(old.get(k) == v for k, v in key.items()):
+            load(base, task)
+            return True
+    except (ValueError, OSError) as e:   # damaged in any way (DatasetError, FileCheckError, ...): make it again
+        warnings.warn(f"regenerating {base}: {e}")
+    return False
 
 
 def load_task_data(task: str, preset: str, data_dir="data", names=None) -> dict[str, dict]:

@@ -13,6 +13,7 @@ the command, preset, seeds, configuration, CPU, library versions and wall time.
 from __future__ import annotations
 
 from milo_lite.experiments import kernel as ke
+from milo_lite.experiments.study import seed_study, seed_study_main
 
 
 def _note(r: dict) -> str:
@@ -20,12 +21,13 @@ def _note(r: dict) -> str:
 
 
 def run(preset: str, out, workers: int | None = None, progress: bool = True) -> tuple:
-    """(result, state) of the study over ``preset``'s seeds (:func:`milo_lite.experiments.kernel.seed_study`)."""
-    return ke.seed_study(preset, out, ke.penalty_runs, ke.penalty_summary, "penalty", _note, workers, progress)
+    """(result, state) of the study over ``preset``'s seeds (:func:`milo_lite.experiments.study.seed_study`)."""
+    return seed_study(preset, ke.config_for_preset(preset), out,
+                      ke.penalty_runs, ke.penalty_summary, "penalty", _note, workers, progress)
 
 
 def main(argv=None) -> int:
-    return ke.seed_study_main(__doc__, run, argv)
+    return seed_study_main(__doc__, run, argv)
 
 
 if __name__ == "__main__":

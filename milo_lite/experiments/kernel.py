@@ -11,7 +11,6 @@ relative condition number is finite.
 """
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from dataclasses import asdict, dataclass, field, replace
@@ -20,15 +19,14 @@ from pathlib import Path
 import numpy as np
 import torch
 from ..models.coverage import calibration_violations, relative_condition_number, second_moment
-from ..io import ResumableRun, read_json
+from ..io import read_json
 from ..models.gp import (GPModel, Kernel, RFFGP, bayes_beta, effective_dimension, fit_hyperparameters, nystrom_eigenvalues)
 from ..models.knr import KNRModel
 from ..envs.pendulum import TASKS, Pendulum, uniform_box
 from ..data.pendulum import load_policies, make_datasets
 from .pendulum import run_bc, run_milo
 from ..parallel import check_runs, in_arm, per_seed
-from ..presets import PRESETS, get_preset
-from ..utils import command_line, cpu_info, seed_everything, versions
+from ..presets import get_preset
 from .. import stats
 from ..engine.penalties import loop_penalty_terms
 from ..engine.rollouts import CalibratedModelEnv, rollout
@@ -637,52 +635,6 @@ def penalty_summary(cfg: KernelConfig, runs: list) -> dict:
                     "pairs, share = lambda b / ((1 - lambda) mmd + lambda b), the penalty's part of the objective")
     res["score"] = "true return of the last iterate (higher is better)"
     return res
-
-
-# studies seed by seed, as their data scripts run them -------------------------------------------
-def seed_study(preset: str, out, runs, summary, key: str, note, workers: int | None = None,
-               progress: bool = True) -> tuple:
-    """A study over ``preset``'s seeds that survives a kill: for each seed not yet saved in
-    ``OUT.partial.json`` (:class:`milo_lite.io.ResumableRun`), ``runs(cfg, [seed], workers)[0]`` is kept
-    and ``note(run)`` logged; then ``summary(cfg, runs)`` goes under ``key`` beside the command, preset,
-    seeds, configuration, CPU, versions and wall time. Every job has one torch thread, so the numbers
-    do not depend on ``workers``. Returns (result, state); ``state.finish(result)`` writes the file."""
-    cfg = config_for_preset(preset)
-    seed_everything(0)      # library calls take explicit generators; this pins anything global
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        state = ResumableRun(out, preset, asdict(cfg), progress)
-        for seed in cfg.seeds:
-            if state.done(seed):
-                continue
-            t0 = time.time()
-            r = runs(cfg, [seed], workers)[0]
-            state.record(seed, r, time.time() - t0)
-            state.note(f"seed {seed}: {note(r)} ({time.time() - t0:.0f} s)", seed=seed)
-    finally:
-        torch.set_num_threads(before)
-    done = [state.parts[str(s)] for s in cfg.seeds]
-    return {"preset": preset, "command": command_line(), "seeds": cfg.seeds, "wall_time_s": state.wall_time_s,
-            key: summary(cfg, done), "config": state.config, "cpu": cpu_info(), "threads_per_job": 1,
-            "versions": versions()}, state
-
-
-def seed_study_main(doc: str, study, argv=None) -> int:
-    """The command line of a :func:`seed_study` script: ``--preset``, ``--out``, ``--workers``,
-    ``--no-progress``; ``study(preset, out, workers, progress)`` returns (result, state)."""
-    ap = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--preset", choices=PRESETS, default=None, help="budget (default: $MILO_PRESET or smoke)")
-    ap.add_argument("--out", required=True, help="path of the JSON file to write")
-    ap.add_argument("--workers", type=int, default=None, help="worker processes (default: one per core)")
-    ap.add_argument("--no-progress", action="store_true", help="no progress lines on stdout")
-    args = ap.parse_args(argv)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    res, state = study(get_preset(args.preset), out, args.workers, not args.no_progress)
-    state.finish(res)
-    print(f"wrote {out}")
-    return 0
 
 
 def run_all(cfg: KernelConfig, progress=None) -> dict:

@@ -90,9 +90,11 @@ offline-rl-results: install
 	$(PY) data_scripts/pendulum_offline_rl.py --preset $(MILO_PRESET) --out results/offline_rl/pendulum_$(MILO_PRESET).json
 
 # The penalty-in-practice runs (the KNR and GP chapters' MILO with its penalty kept, and MILO-GP
-# without b; about 15 min on one core): make penalty-results MILO_PRESET=cpu
+# without b, 54 min on one core of a 2-core AMD machine beside two other runs; then the practical
+# chapter's MILO with its penalty kept): make penalty-results MILO_PRESET=cpu
 penalty-results: install
 	$(PY) data_scripts/penalty_in_practice.py --preset $(MILO_PRESET) --out results/penalty/$(MILO_PRESET).json
+	$(PY) data_scripts/penalty_ensemble.py --preset $(MILO_PRESET) --out results/penalty/ensemble_$(MILO_PRESET).json
 
 # The MuJoCo expert pools and offline datasets of every task, from the committed policies:
 # make datasets MILO_PRESET=cpu   (1M transitions per dataset; smoke: 10 000)

@@ -84,3 +84,32 @@ def test_the_tabular_share_splits_milos_optimal_objective():
         free = ex.fit_policy(pb, "milo_no_penalty")
         ipm_free = milo_objective(pb.model_mdp, free, np.zeros_like(pb.b), pb.d_e)
         assert ipm_free <= obj - e_b + 1e-9      # without b the LP matches d_e at least as closely
+
+
+def test_the_ensemble_row_keeps_the_practical_chapters_milo_run(data_script, monkeypatch, tmp_path):
+    """The ensemble arm's final return and curve are the practical chapter's MILO run with b, to the
+    last bit; its share is lambda b / ((1 - lambda) mmd + lambda b) of its own logged terms; the file
+    holds what a result file must."""
+    from milo_lite.experiments import pendulum as pendulum_exp
+    tiny = pendulum_exp.PendulumMiloConfig(seeds=[0], n_offline=600, n_expert=50, ensemble_hidden=(16, 16),
+                                           ensemble_epochs=2, iterations=2, rollouts_per_iter=6, eval_every=1,
+                                           eval_episodes=2)
+    sc = data_script("penalty_ensemble")
+    monkeypatch.setattr(sc.pendulum_exp, "config_for_preset", lambda preset: tiny)
+    out = tmp_path / "e.json"
+    assert sc.main(["--preset", "smoke", "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    r = json.loads(out.read_text())
+    for key in ("preset", "command", "seeds", "wall_time_s", "config", "cpu", "versions"):
+        assert key in r, key
+    e = r["penalty"]["ensemble"]
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)          # as the script's jobs
+    try:
+        chapter = pendulum_exp._seed_runs(tiny, 0, "milo")
+    finally:
+        torch.set_num_threads(before)
+    assert json.dumps(e["curves"][0]) == json.dumps(chapter["milo"]) and e["values"] == [chapter["milo"][-1]]
+    b, f, lam = e["b"]["mean"], e["mmd"]["mean"], e["lambda"]
+    assert lam == tiny.lambda_penalty and 0 < e["share"]["mean"] < 1
+    assert e["share"]["mean"] == pytest.approx(penalty_share(lam, b, f))
+    assert set(r["penalty"]["references"]["ensemble"]) == {"expert", "behaviour"}

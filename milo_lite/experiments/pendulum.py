@@ -1,7 +1,7 @@
 """MILO against BC on the pendulum test bed (chapter "The practical algorithm")."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -13,11 +13,12 @@ from ..models.coverage import gaussian_l1
 from ..engine.milo import Milo, MiloConfig
 from ..models.ensemble import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble
 from ..engine.npg import NPGConfig, PGConfig, ValueFunction
-from ..engine.penalties import max_pairwise_discrepancy
+from ..engine.penalties import loop_penalty_terms, max_pairwise_discrepancy
 from ..envs.pendulum import Pendulum, PendulumFeatures, cost_input, uniform_box
 from ..data.pendulum import evaluate_policy, load_policies, make_datasets, new_policy
 from ..parallel import check_runs, in_arm, per_seed
 from ..presets import get_preset
+from .. import stats
 
 POLICY_DIR = Path(__file__).resolve().parents[2] / "data" / "pendulum"   # the repository's data/
 
@@ -207,3 +208,41 @@ def calibration_all(cfg: PendulumMiloConfig, workers: int | None = 1, preps: lis
     if preps is not None:
         return [ensemble_calibration(p, seed=seed) for seed, p in zip(cfg.seeds, preps, strict=True)]
     return per_seed(calibration_seed, cfg, workers, "calibration seeds")
+
+
+# the penalty in practice: the ensemble's row ------------------------------------------------
+def _penalty_seed(cfg: PendulumMiloConfig, seed: int) -> dict:
+    """One seed of the penalty study's ensemble row: this chapter's MILO run (its data, ensemble and
+    loop: the run of its comparison), its final true return and curve, and its penalty against its
+    MMD over the last iterations (:func:`loop_penalty_terms`); the expert's and behaviour policy's
+    returns beside them."""
+    prep = prepare(cfg, seed)
+    h = run_milo(prep, cfg, seed, True)
+    return {"ensemble": {"final": h[-1]["true_return"], "curve": [x["true_return"] for x in h],
+                         **loop_penalty_terms(h, cfg.lambda_penalty)},
+            "ensemble_references": {
+                "expert": evaluate_policy(prep["env"], prep["policies"]["expert"])["mean"],
+                "behaviour": evaluate_policy(prep["env"], prep["policies"]["behaviour_50"], deterministic=False)["mean"]}}
+
+
+def penalty_runs(cfg: PendulumMiloConfig, seeds, workers: int | None = 1) -> list:
+    """:func:`_penalty_seed` for each of ``seeds``, one job per seed (in ``workers`` processes)."""
+    return per_seed(_penalty_seed, replace(cfg, seeds=list(seeds)), workers, "penalty runs")
+
+
+def penalty_summary(cfg: PendulumMiloConfig, runs: list) -> dict:
+    """Mean and sample std over seeds of the final return, b, f and share (the schema of
+    :func:`milo_lite.experiments.kernel.penalty_summary`, arm ``ensemble``)."""
+    r = [x["ensemble"] for x in runs]
+    res = {"ensemble": stats.mean_std([x["final"] for x in r], values=True)}
+    for k in ("b", "mmd", "share"):
+        res["ensemble"][k] = stats.mean_std([x[k] for x in r], values=True)
+    res["ensemble"]["lambda"] = r[0]["lambda"]
+    res["ensemble"]["curves"] = [x["curve"] for x in r]
+    res["references"] = {"ensemble": {k: stats.mean_std([x["ensemble_references"][k] for x in runs], values=True)
+                                      for k in ("expert", "behaviour")}}
+    res["eval_iterations"] = [i for i in range(1, cfg.iterations + 1) if i % cfg.eval_every == 0 or i == cfg.iterations]
+    res["terms"] = ("over the last 10 iterations: b the mean penalty of the rollouts, mmd the MMD to the expert "
+                    "pairs, share = lambda b / ((1 - lambda) mmd + lambda b), the penalty's part of the objective")
+    res["score"] = "true return of the last iterate (higher is better)"
+    return res

@@ -88,7 +88,7 @@ def load_result_run(a) -> dict:
     policy = mx.load_result_policy(res_file, res)
     prep = mx.prepare(spec.name, cfg, a.seed, preset, a.data_dir,
                       cache_dir=mx.ensemble_cache_dir(a.results, spec.name, preset))
-    if prep["fit"]["key"] != res["ensemble_fit"]["key"]:
+    if prep.fit["key"] != res["ensemble_fit"]["key"]:
         raise ValueError(f"the cached ensemble is not the one of {res_file}")
     return {"preset": preset, "spec": spec, "cfg": cfg, "variant": variant, "folder": folder,
             "result_file": res_file, "result": res, "policy": policy, "prep": prep}

@@ -279,10 +279,10 @@ def test_a_damaged_cache_entry_is_refitted_to_the_same_model(fake_hopper_data, t
         pt.with_suffix(".fit.json").write_text(json.dumps({**fit, "key": {"other": 1}}))
     with pytest.warns(RuntimeWarning, match="refitting the cached ensemble"):
         again = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, cache_dir=cache)
-    s, a = first["offline"]["s"][:50], first["offline"]["a"][:50]
-    assert torch.equal(first["ensemble"].predict(s, a), again["ensemble"].predict(s, a))
+    s, a = first.offline["s"][:50], first.offline["a"][:50]
+    assert torch.equal(first.ensemble.predict(s, a), again.ensemble.predict(s, a))
     third = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, cache_dir=cache)   # whole again: no warning
-    assert third["fit"]["key"] == first["fit"]["key"]
+    assert third.fit["key"] == first.fit["key"]
 
 
 def test_too_many_expert_trajectories_name_the_pool(fake_hopper_data):

@@ -291,19 +291,19 @@ def test_the_run_hands_its_rollout_rules_to_the_loop(fake_hopper_data, monkeypat
     assert mcfg.action_clip == 1.0 and mcfg.rff_kind == "uniform" and mcfg.seed == 10_000
     assert mx.milo_config("Hopper", mx.config_for("Hopper", "smoke"), 0, True).action_clip is None
     prep = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False)
-    prep["ensemble"] = DynamicsEnsemble(12, 3, 2, hidden=(8,))
+    prep.ensemble = DynamicsEnsemble(12, 3, 2, hidden=(8,))
     loop = mx.milo_loop(prep, cfg, mcfg, mx.new_policy("Hopper", cfg, 0), ValueFunction(12, hidden=(8,)))
     assert loop.env.action_clip == 1.0 and loop.rff.kind == "uniform"
-    assert loop.env.max_state_norm == pytest.approx(2 * float(prep["expert"]["s"].norm(dim=-1).max()))
+    assert loop.env.max_state_norm == pytest.approx(2 * float(prep.expert["s"].norm(dim=-1).max()))
     monkeypatch.delenv("MILO_PRECISION", raising=False)
-    plain = json.loads(mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False)["key"])["fit"]
+    plain = json.loads(mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False).key)["fit"]
     monkeypatch.setenv("MILO_PRECISION", "float32")
-    forced = json.loads(mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False)["key"])["fit"]
+    forced = json.loads(mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False).key)["fit"]
     assert "resolved_precision" not in plain and forced == {**plain, "resolved_precision": "float32"}
     # bf16 forced on a CPU without AMX is emulated: a key of its own, never a native bf16 model's
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
     monkeypatch.setenv("MILO_PRECISION", "bfloat16")
-    emulated = json.loads(mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False)["key"])["fit"]
+    emulated = json.loads(mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False).key)["fit"]
     assert emulated == {**plain, "resolved_precision": "bfloat16_emulated"}
 
 
@@ -377,18 +377,18 @@ def test_reset_starts_draw_from_the_offline_episodes_first_states(fake_hopper_da
     prep = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data)
     off = mujoco_data.load(fake_hopper_data / "Hopper" / "smoke" / "offline_behaviour_25", "Hopper")
     firsts = off["s"][[e.start for e in mujoco_data.episodes(off)]]
-    assert np.array_equal(prep["offline"]["initial_s"].numpy(), firsts)
+    assert np.array_equal(prep.offline["initial_s"].numpy(), firsts)
     assert np.allclose(firsts[:, 0], 0)             # a reset's displacement is zero
     mcfg = MiloConfig(iterations=1, rollouts_per_iter=50, horizon=5, initial_start_fraction=0.8, progress=False)
-    m = Milo(prep["ensemble"], prep["offline"], prep["expert"], mx.new_policy("Hopper", cfg, 0),
+    m = Milo(prep.ensemble, prep.offline, prep.expert, mx.new_policy("Hopper", cfg, 0),
              __import__("milo_lite.engine.npg", fromlist=["ValueFunction"]).ValueFunction(12, (8,)), mcfg,
-             initial_states=prep["offline"]["initial_s"])
+             initial_states=prep.offline["initial_s"])
     s0 = m.start_states(50).numpy()
     is_first = (s0[:, None, :] == firsts[None]).all(-1).any(1)
-    is_expert = (s0[:, None, :] == prep["expert"]["s"].numpy()[None]).all(-1).any(1)
+    is_expert = (s0[:, None, :] == prep.expert["s"].numpy()[None]).all(-1).any(1)
     assert is_expert[:10].all() and is_first[10:].all()       # 10 expert starts, then 40 resets
     with pytest.raises(ValueError, match="initial_states"):
-        Milo(prep["ensemble"], prep["offline"], prep["expert"], mx.new_policy("Hopper", cfg, 0),
+        Milo(prep.ensemble, prep.offline, prep.expert, mx.new_policy("Hopper", cfg, 0),
              __import__("milo_lite.engine.npg", fromlist=["ValueFunction"]).ValueFunction(12, (8,)), mcfg)
 
 
@@ -456,11 +456,11 @@ def test_offline_rl_charges_the_simulators_reward_and_no_expert_data_reaches_its
     from milo_lite.engine import milo as milo_mod
     cfg = replace(mx.config_for("Hopper", "smoke"), state_norm="expert", iterations=2)
     prep = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data)
-    off = np.load(fake_hopper_data / "Hopper" / "smoke" / f"offline_{prep['offline_level']}.npz")
-    n = len(prep["offline"]["s"])
-    cost, r_ref = mx.known_cost("Hopper", prep["offline"])
+    off = np.load(fake_hopper_data / "Hopper" / "smoke" / f"offline_{prep.offline_level}.npz")
+    n = len(prep.offline["s"])
+    cost, r_ref = mx.known_cost("Hopper", prep.offline)
     assert r_ref > 0 and r_ref == pytest.approx(np.quantile(off["r"][:n], mx.RL_REWARD_QUANTILE), rel=1e-5)
-    c = cost(prep["offline"]["s"], prep["offline"]["a"], prep["offline"]["s_next"])
+    c = cost(prep.offline["s"], prep.offline["a"], prep.offline["s_next"])
     np.testing.assert_allclose(c.numpy(), -off["r"][:n] / r_ref, rtol=1e-4, atol=1e-5)
 
     seen, real = [], milo_mod.policy_update
@@ -468,7 +468,7 @@ def test_offline_rl_charges_the_simulators_reward_and_no_expert_data_reaches_its
         seen.append((batch, reward.clone(), npg.bc_coef)), real(p, v, batch, reward, npg, *rest))[1])
 
     def final_policy(method, expert):
-        p = dict(prep, expert=expert, expert_bc={k: expert[k] for k in ("s", "a")})
+        p = replace(prep, expert=expert, expert_bc={k: expert[k] for k in ("s", "a")})
         rl = mx.is_rl(method)
         mcfg = mx.milo_config("Hopper", cfg, 0, True, rl=rl)
         pol = mx.new_policy("Hopper", cfg, 0)
@@ -477,24 +477,24 @@ def test_offline_rl_charges_the_simulators_reward_and_no_expert_data_reaches_its
         loop.run()
         return torch.cat([q.detach().flatten() for q in pol.parameters()]), loop
 
-    pol_rl, loop = final_policy("rl", prep["expert"])
+    pol_rl, loop = final_policy("rl", prep.expert)
     assert loop.cfg.lambda_penalty == mx.RL_LAMBDA == 0.5 and loop.cfg.cost_clip == "none"
     # a variant's lambda (--lambda-penalty) reaches offline RL as it reaches MILO, not the default
     for method in ("rl", "milo"):
         assert mx.milo_config("Hopper", replace(cfg, lambda_penalty=0.1), 0, True, rl=mx.is_rl(method)).lambda_penalty == 0.1
-    assert loop.env.max_state_norm == pytest.approx(2 * float(prep["offline"]["s"].norm(dim=-1).max()))
+    assert loop.env.max_state_norm == pytest.approx(2 * float(prep.offline["s"].norm(dim=-1).max()))
     batch, reward, bc_coef = seen[0]
     m = batch.mask.bool()
     expect = -(0.5 * cost(batch.s, batch.a, batch.s_next) + 0.5 * batch.extra["penalty"])
     assert bc_coef == 0.0
     torch.testing.assert_close(reward[m], expect[m])
     starts = batch.s[:, 0]
-    assert (starts[:, None, :] == prep["offline"]["s"][None]).all(-1).any(1).all()
+    assert (starts[:, None, :] == prep.offline["s"][None]).all(-1).any(1).all()
     # other expert pairs of the same size: the same offline RL policy, another MILO policy
     g = torch.Generator().manual_seed(5)
-    other = {k: v[torch.randperm(len(v), generator=g)] + 0.3 for k, v in prep["expert"].items()}
+    other = {k: v[torch.randperm(len(v), generator=g)] + 0.3 for k, v in prep.expert.items()}
     assert torch.equal(final_policy("rl", other)[0], pol_rl)
-    assert not torch.equal(final_policy("milo", other)[0], final_policy("milo", prep["expert"])[0])
+    assert not torch.equal(final_policy("milo", other)[0], final_policy("milo", prep.expert)[0])
 
 
 def test_offline_rl_summary_pairs_each_penalty_ablation():

@@ -138,7 +138,7 @@ def test_cells_share_an_ensemble_key_exactly_when_prepare_shares_the_fit(fake_ho
     # the sweep's key holds the fields of mx.prepare's cache key, less the data's size and digests
     for extra in ([], ["--ensemble-epochs", "7"]):
         cfg, _ = mx.variant_config("Hopper", "smoke", **({"ensemble_epochs": 7} if extra else {}))
-        fields = json.loads(mx.prepare("Hopper", cfg, 1, "smoke", fake_hopper_data, need_model=False)["key"])
+        fields = json.loads(mx.prepare("Hopper", cfg, 1, "smoke", fake_hopper_data, need_model=False).key)
         planned = json.loads(key("--method", "milo", *extra)[-1])
         fields["fit"].pop("master_weights", None), planned["fit"].pop("master_weights", None)
         assert {k: v for k, v in fields.items() if k not in ("n", "data_sha256")} == planned

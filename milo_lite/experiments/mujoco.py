@@ -369,8 +369,37 @@ def ensemble_identity(task: str, cfg: ReproConfig, seed: int) -> dict:
             "seed": seed, "members": cfg.ensemble_members, "hidden": list(cfg.ensemble_hidden), "fit": asdict(fit)}
 
 
+@dataclass
+class Prepared:
+    """What one seed of a MuJoCo run reads: its data, expert pairs and fitted ensemble."""
+
+    task: str
+    """The task's canonical name."""
+    offline: dict
+    """The offline transitions used, tensors ``s``, ``a``, ``s_next`` (N, .), and ``initial_s``, the
+    first state of every offline episode (samples of the reset distribution)."""
+    offline_level: str
+    """The offline dataset's behaviour level (``behaviour_50``, ``behaviour_25``, ``random``)."""
+    expert: dict
+    """The expert pairs of the cost and the rollout starts: ``s``, ``a``, ``s_next`` (n_e, .)."""
+    expert_bc: dict
+    """The expert pairs of the BC term and the BC baselines (``s``, ``a``), a second draw."""
+    ensemble: DynamicsEnsemble | None
+    """The fitted ensemble (None when the method needs no model)."""
+    fit: dict | None
+    """The ensemble's fit record (best epoch, holdout MSE, wall time, cache key), or None."""
+    key: str
+    """The cache key of the ensemble: data identity, digests and the whole fit configuration (JSON)."""
+    data_sha256: dict
+    """The digests of the two dataset files read, {file: sha256}."""
+    pool: dict
+    """The expert pool as loaded (arrays and ``meta``)."""
+    pool_return: float
+    """The mean return of the expert pool's episodes."""
+
+
 def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data", cache_dir=None,
-            device=None, need_model: bool = True, progress: bool = False) -> dict:
+            device=None, need_model: bool = True, progress: bool = False) -> Prepared:
     """Data (offline, expert pairs, expert pool) and the fitted ensemble for one seed."""
     spec = get_task(task)
     ident = ensemble_identity(spec.name, cfg, seed)
@@ -435,10 +464,9 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
                     ckpt.unlink()
     # the digests of both files this seed reads (BC and ValueDICE have no ensemble key to hold them)
     data_sha256 = {"expert_pool": pool["meta"].get("sha256"), f"offline_{level}": off["meta"].get("sha256")}
-    return {"task": spec.name, "offline": offline, "offline_level": level, "expert": expert, "key": key,
-            "data_sha256": data_sha256,
-            "expert_bc": expert_bc, "ensemble": ens, "fit": fit_info, "pool": pool,
-            "pool_return": float(np.mean(pool["meta"]["episode_returns"]))}
+    return Prepared(task=spec.name, offline=offline, offline_level=level, expert=expert, expert_bc=expert_bc,
+                    ensemble=ens, fit=fit_info, key=key, data_sha256=data_sha256, pool=pool,
+                    pool_return=float(np.mean(pool["meta"]["episode_returns"])))
 
 
 def _cached_ensemble(path, key: str, device):
@@ -511,33 +539,33 @@ def new_policy(task: str, cfg: ReproConfig, seed: int, hidden=None) -> GaussianP
                           min_log_std=-2.0, generator=torch.Generator().manual_seed(seed))
 
 
-def run_valuedice(prep: dict, cfg: ReproConfig, seed: int) -> dict:
-    task = prep["task"]
+def run_valuedice(prep: Prepared, cfg: ReproConfig, seed: int) -> dict:
+    task = prep.task
     pol = new_policy(task, cfg, seed, policy_hidden("valuedice", cfg))
     g = torch.Generator().manual_seed(10_000 + seed)   # not the policy initialisation's stream
     # warm start as MILO's: one epoch of MSE BC on the offline data (the paper, Section 6.1)
-    behaviour_cloning(pol, prep["offline"]["s"], prep["offline"]["a"], BCConfig(loss="mse", epochs=1), g)
+    behaviour_cloning(pol, prep.offline["s"], prep.offline["a"], BCConfig(loss="mse", epochs=1), g)
     low, high = action_bounds(task)
     log = []
-    valuedice(pol, prep["expert"], prep["offline"], cfg.valuedice, g, low, high, log=log.append)
+    valuedice(pol, prep.expert, prep.offline, cfg.valuedice, g, low, high, log=log.append)
     ev = evaluate(task, pol, cfg.eval_episodes)
     return {"curve": [{"iteration": cfg.valuedice.iterations, "return_mean": ev["return_mean"],
                        "return_std": ev["return_std"]}], "final": ev, "train_log": log, "policy": pol}
 
 
-def run_bc(prep: dict, cfg: ReproConfig, seed: int, data: str) -> dict:
-    s, a = prep["expert_bc"]["s"], prep["expert_bc"]["a"]
+def run_bc(prep: Prepared, cfg: ReproConfig, seed: int, data: str) -> dict:
+    s, a = prep.expert_bc["s"], prep.expert_bc["a"]
     epochs = cfg.bc_epochs
     g = torch.Generator().manual_seed(10_000 + seed)
     if data == "offline_expert":
         # the same number of gradient steps on the same number of samples: one pass over
         # epochs * n_e rows drawn uniformly from offline + expert
-        s_all, a_all = torch.cat([s, prep["offline"]["s"]]), torch.cat([a, prep["offline"]["a"]])
+        s_all, a_all = torch.cat([s, prep.offline["s"]]), torch.cat([a, prep.offline["a"]])
         idx = torch.randint(len(s_all), (epochs * len(s),), generator=g)
         s, a, epochs = s_all[idx], a_all[idx], 1
-    pol = new_policy(prep["task"], cfg, seed)
+    pol = new_policy(prep.task, cfg, seed)
     losses = behaviour_cloning(pol, s, a, BCConfig(loss="nll", epochs=epochs), g)
-    ev = evaluate(prep["task"], pol, cfg.eval_episodes)
+    ev = evaluate(prep.task, pol, cfg.eval_episodes)
     return {"curve": [{"iteration": 0, **{k: ev[k] for k in ("return_mean", "return_std")}}],
             "final": ev, "bc_losses": losses[-1:], "policy": pol}
 
@@ -579,31 +607,31 @@ def symmetric_bound(task: str) -> float:
     return high
 
 
-def milo_loop(prep: dict, cfg: ReproConfig, mcfg: MiloConfig, policy: GaussianPolicy, value: ValueFunction,
+def milo_loop(prep: Prepared, cfg: ReproConfig, mcfg: MiloConfig, policy: GaussianPolicy, value: ValueFunction,
               eval_fn=None, out_dir=None, known_cost_fn=None) -> Milo:
     """The MILO loop on one seed's prepared data and ensemble, with the task's termination and the
     run's rule for rollouts that leave the data (offline RL: with ``known_cost_fn``)."""
-    task = prep["task"]
+    task = prep.task
     # offline RL has no expert data: the authors' rule 2 max ||s|| over the offline states instead
-    ref_s = prep["expert"]["s"] if known_cost_fn is None else prep["offline"]["s"]
-    return Milo(prep["ensemble"], prep["offline"], prep["expert"], policy, value, mcfg,
+    ref_s = prep.expert["s"] if known_cost_fn is None else prep.offline["s"]
+    return Milo(prep.ensemble, prep.offline, prep.expert, policy, value, mcfg,
                 terminated_fn=termination_fn(task), eval_fn=eval_fn, out_dir=out_dir,
-                max_state_norm=state_norm_bound(cfg, ref_s), bc_expert=prep["expert_bc"],
-                initial_states=prep["offline"]["initial_s"], known_cost_fn=known_cost_fn)
+                max_state_norm=state_norm_bound(cfg, ref_s), bc_expert=prep.expert_bc,
+                initial_states=prep.offline["initial_s"], known_cost_fn=known_cost_fn)
 
 
-def run_milo(prep: dict, cfg: ReproConfig, seed: int, method: str = "milo", out_dir=None,
+def run_milo(prep: Prepared, cfg: ReproConfig, seed: int, method: str = "milo", out_dir=None,
              progress: bool = False) -> dict:
     """One run of the loop: ``method`` is imitation ('milo', 'milo_no_penalty') or offline RL with
     the known cost ('rl', 'rl_no_penalty'), in the same ensemble, penalty and NPG."""
     check_loop_method(method)
-    task = prep["task"]
+    task = prep.task
     spec = get_task(task)
     pol = new_policy(task, cfg, seed)
     val = ValueFunction(spec.obs_dim, cfg.value_hidden, generator=torch.Generator().manual_seed(seed + 1))
     use_penalty, rl = not method.endswith("no_penalty"), is_rl(method)
     lam = penalty_weight(task, cfg, method)
-    cost_fn, r_ref = known_cost(task, prep["offline"]) if rl else (None, None)
+    cost_fn, r_ref = known_cost(task, prep.offline) if rl else (None, None)
     t0 = time.time()
 
     def evaluate_cb(policy, it):   # reporting only: the loop never reads it
@@ -614,7 +642,7 @@ def run_milo(prep: dict, cfg: ReproConfig, seed: int, method: str = "milo", out_
 
     if out_dir is not None:   # a checkpoint of another configuration or other data is not resumed
         out_dir = Path(out_dir)
-        run_key = {"data": json.loads(prep["key"]), "config": asdict(cfg), "use_penalty": use_penalty,
+        run_key = {"data": json.loads(prep.key), "config": asdict(cfg), "use_penalty": use_penalty,
                    "lambda_penalty": lam}
         if rl:      # (MILO's key as before, so that its checkpoints resume)
             run_key |= {"known_cost": True, "reward_scale": r_ref}
@@ -729,8 +757,8 @@ def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="
     extra = {"known_cost": res["known_cost"]} if "known_cost" in res else {}
     return {"task": spec.name, "method": method, "seed": seed, "preset": preset, "config": asdict(cfg),
             "lambda_penalty": lam if method in LOOP_METHODS else None, **extra,
-            "offline": prep["offline_level"], "n_offline": len(prep["offline"]["s"]),
-            "n_expert_pairs": len(prep["expert"]["s"]), "data_sha256": prep["data_sha256"], "ensemble_fit": prep["fit"],
+            "offline": prep.offline_level, "n_offline": len(prep.offline["s"]),
+            "n_expert_pairs": len(prep.expert["s"]), "data_sha256": prep.data_sha256, "ensemble_fit": prep.fit,
             "curve": res["curve"], "final": {**final, **score(final["return_mean"], r_exp, r_rand)},
             "expert_return": r_exp, "random_return": r_rand, "wall_s": time.time() - t0,
             "model_precision": precision_name(resolve_precision("auto", device or "cpu"), device or "cpu"),

@@ -4,7 +4,8 @@ name): the practical chapter's MILO runs with their penalty and MMD kept, one JS
     python data_scripts/penalty_ensemble.py --preset cpu --out results/penalty/ensemble_cpu.json
 
 The data, seeds, ensemble and loop are the practical chapter's (``milo_lite.experiments.pendulum``):
-each seed is that chapter's MILO run with the penalty. Each finished seed is saved to
+each seed is that chapter's MILO run with the penalty, one job on one core (``--workers`` changes
+nothing here: the seeds run in turn, so that each is saved as it ends). Each finished seed is saved to
 ``OUT.partial.json``; a rerun with the same arguments continues after it. Progress lines go to
 ``OUT.log.jsonl``. The file records the command, preset, seeds, configuration, CPU, library
 versions and wall time.

@@ -99,7 +99,8 @@ def test_committed_result_files_carry_their_provenance():
     also their seed and wall time, and a summary names exactly the seed files beside it."""
     import json
 
-    files = [f for f in (ROOT / "results").rglob("*.json") if "scratch" not in f.parts]
+    files = [f for f in (ROOT / "results").rglob("*.json")
+             if "scratch" not in f.parts and not f.name.endswith(".partial.json")]   # a run in progress (ignored by git)
     assert files
     for f in files:
         d = json.loads(f.read_text())

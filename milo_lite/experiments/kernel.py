@@ -620,7 +620,7 @@ def penalty_runs(cfg: KernelConfig, seeds, workers: int | None = 1) -> list:
 
 
 def penalty_summary(cfg: KernelConfig, runs: list) -> dict:
-    """Mean and sample std over seeds of each arm's final return, b, f and share."""
+    """Mean and sample std over seeds of each arm's final return, b, mmd and share."""
     res = {}
     for arm in PENALTY_ARMS:
         res[arm] = mean_std([r[arm]["final"] for r in runs])

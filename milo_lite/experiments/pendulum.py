@@ -1,4 +1,5 @@
-"""MILO against BC on the pendulum test bed (chapter "The practical algorithm")."""
+"""MILO against BC on the pendulum test bed (chapter "The practical algorithm"), the ensemble's
+calibration, and the pendulum ensemble's row of the penalty study (chapter "Neural MILO")."""
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
@@ -231,7 +232,7 @@ def penalty_runs(cfg: PendulumMiloConfig, seeds, workers: int | None = 1) -> lis
 
 
 def penalty_summary(cfg: PendulumMiloConfig, runs: list) -> dict:
-    """Mean and sample std over seeds of the final return, b, f and share (the schema of
+    """Mean and sample std over seeds of the final return, b, mmd and share (the schema of
     :func:`milo_lite.experiments.kernel.penalty_summary`, arm ``ensemble``)."""
     r = [x["ensemble"] for x in runs]
     res = {"ensemble": stats.mean_std([x["final"] for x in r], values=True)}

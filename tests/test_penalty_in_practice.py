@@ -40,16 +40,22 @@ def test_the_share_by_hand():
         ke._penalty_seed(TINY, 0, "milo")
 
 
+def _run_script(sc, out) -> dict:
+    """Run a study script at its patched tiny config; its result file, whose provenance is checked."""
+    assert sc.main(["--preset", "smoke", "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    r = json.loads(out.read_text())
+    for key in ("preset", "command", "seeds", "wall_time_s", "config", "cpu", "versions"):
+        assert key in r, key
+    return r
+
+
 def test_the_script_keeps_the_kernel_chapters_runs_and_their_penalty(data_script, monkeypatch, tmp_path):
     """The KNR arm is the KNR chapter's MILO run and the GP arm the GP chapter's, to the last bit;
     without b the GP run differs; the file holds what a result file must."""
     sc = data_script("penalty_in_practice")
     monkeypatch.setattr(sc.ke, "config_for_preset", lambda preset: TINY)
     out = tmp_path / "p.json"
-    assert sc.main(["--preset", "smoke", "--out", str(out), "--workers", "1", "--no-progress"]) == 0
-    r = json.loads(out.read_text())
-    for key in ("preset", "command", "seeds", "wall_time_s", "config", "cpu", "versions"):
-        assert key in r, key
+    r = _run_script(sc, out)
     p = r["penalty"]
     before = torch.get_num_threads()
     torch.set_num_threads(1)          # as the script's jobs
@@ -96,11 +102,7 @@ def test_the_ensemble_row_keeps_the_practical_chapters_milo_run(data_script, mon
                                            eval_episodes=2)
     sc = data_script("penalty_ensemble")
     monkeypatch.setattr(sc.pendulum_exp, "config_for_preset", lambda preset: tiny)
-    out = tmp_path / "e.json"
-    assert sc.main(["--preset", "smoke", "--out", str(out), "--workers", "1", "--no-progress"]) == 0
-    r = json.loads(out.read_text())
-    for key in ("preset", "command", "seeds", "wall_time_s", "config", "cpu", "versions"):
-        assert key in r, key
+    r = _run_script(sc, tmp_path / "e.json")
     e = r["penalty"]["ensemble"]
     before = torch.get_num_threads()
     torch.set_num_threads(1)          # as the script's jobs

@@ -7,11 +7,9 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-import torch
-
 from ..io import ResumableRun
 from ..presets import PRESETS, get_preset
-from ..utils import command_line, cpu_info, seed_everything, versions
+from ..utils import command_line, cpu_info, seed_everything, torch_threads, versions
 
 
 def seed_study(preset: str, cfg, out, runs, summary, key: str, note, workers: int | None = None,
@@ -23,9 +21,7 @@ def seed_study(preset: str, cfg, out, runs, summary, key: str, note, workers: in
     Every job has one torch thread, so the numbers do not depend on ``workers``. Returns (result,
     state); ``state.finish(result)`` writes the file."""
     seed_everything(0)      # library calls take explicit generators; this pins anything global
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         state = ResumableRun(out, preset, asdict(cfg), progress)
         for seed in cfg.seeds:
             if state.done(seed):
@@ -34,8 +30,6 @@ def seed_study(preset: str, cfg, out, runs, summary, key: str, note, workers: in
             r = runs(cfg, [seed], workers)[0]
             state.record(seed, r, time.time() - t0)
             state.note(f"seed {seed}: {note(r)} ({time.time() - t0:.0f} s)", seed=seed)
-    finally:
-        torch.set_num_threads(before)
     done = [state.parts[str(s)] for s in cfg.seeds]
     return {"preset": preset, "command": command_line(), "seeds": cfg.seeds, "wall_time_s": state.wall_time_s,
             key: summary(cfg, done), "config": state.config, "cpu": cpu_info(), "threads_per_job": 1,

@@ -54,20 +54,28 @@ def in_arm(arm: str | None, key: str) -> bool:
     return arm is None or arm == key
 
 
-def per_seed(fn, cfg, workers: int | None = 1, desc: str | None = None, arms=None, shared=None) -> list:
+def per_seed(fn, cfg, workers: int | None = 1, desc: str | None = None, arms=None, shared=None, seeds=None) -> list:
     """``[fn(cfg, seed) for seed in cfg.seeds]``.  ``workers`` 1: a loop in this process with its torch
     threads as they are; otherwise :func:`map_jobs` (one torch thread per worker, the numbers of a
     one-thread serial loop), with a progress bar named ``desc``.
 
     With ``arms``, each seed is one job per arm, ``fn(cfg, seed, arm)``, and a seed's result is the
     union of its arms' dicts: jobs of half the size keep both cores busy to the end.  ``shared``, one
-    value per seed (what its arms would each compute, such as the fitted model), is passed to every
-    job of that seed as one more argument."""
+    value per seed of ``cfg`` (what its arms would each compute, such as the fitted model), is passed
+    to every job of that seed as one more argument.  ``seeds``, some of ``cfg.seeds`` (None: all),
+    runs only those: a job depends on its seed alone, so parts run apart and concatenated in the
+    config's order equal the whole (a chapter keeps each cell short so)."""
     if shared is not None and len(shared) != len(cfg.seeds):
         raise ValueError(f"shared holds {len(shared)} values for {len(cfg.seeds)} seeds")
-    extra = [() if shared is None else (shared[i],) for i in range(len(cfg.seeds))]
-    jobs = [(cfg, seed, *extra[i]) for i, seed in enumerate(cfg.seeds)] if arms is None else \
-        [(cfg, seed, arm, *extra[i]) for i, seed in enumerate(cfg.seeds) for arm in arms]
+    all_seeds = list(cfg.seeds)
+    seeds = all_seeds if seeds is None else list(seeds)
+    unknown = [s for s in seeds if s not in all_seeds]
+    if unknown or len(set(seeds)) != len(seeds):
+        raise ValueError(f"seeds must be distinct seeds of the config {all_seeds}, got {seeds}")
+    at = [all_seeds.index(s) for s in seeds]
+    extra = [() if shared is None else (shared[i],) for i in at]
+    jobs = [(cfg, seed, *extra[k]) for k, seed in enumerate(seeds)] if arms is None else \
+        [(cfg, seed, arm, *extra[k]) for k, seed in enumerate(seeds) for arm in arms]
     if workers == 1:
         out = [fn(*j) for j in jobs]
     else:

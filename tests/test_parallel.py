@@ -65,6 +65,25 @@ def _same_key(cfg, seed, arm):
     return {"x": seed}
 
 
+def _echo(cfg, seed, arm, shared):
+    return {arm: (seed, shared)}
+
+
+def test_a_subset_of_seeds_gets_its_own_shared_values_in_order():
+    cfg = replace(_tiny_kernel_cfg(), seeds=[3, 5, 7])
+    shared = ["s3", "s5", "s7"]
+    whole = per_seed(_echo, cfg, workers=1, arms=("a", "b"), shared=shared)
+    assert whole[1] == {"a": (5, "s5"), "b": (5, "s5")}
+    parts = per_seed(_echo, cfg, workers=1, arms=("a", "b"), shared=shared, seeds=[3]) + \
+        per_seed(_echo, cfg, workers=1, arms=("a", "b"), shared=shared, seeds=[5, 7])
+    assert parts == whole
+    assert per_seed(_echo, cfg, workers=1, arms=("a",), shared=shared, seeds=[7]) == [{"a": (7, "s7")}]
+    with pytest.raises(ValueError, match=r"seeds of the config \[3, 5, 7\], got \[4\]"):
+        per_seed(_echo, cfg, workers=1, arms=("a",), shared=shared, seeds=[4])
+    with pytest.raises(ValueError, match="distinct"):
+        per_seed(_echo, cfg, workers=1, arms=("a",), shared=shared, seeds=[5, 5])
+
+
 def test_pendulum_run_all_workers_equal_serial():
     cfg = replace(pe.config_for_preset("smoke"), seeds=[0, 1], n_offline=500, ensemble_epochs=2, iterations=2,
                   rollouts_per_iter=10, eval_every=2, eval_episodes=3)
@@ -86,6 +105,11 @@ def test_pendulum_run_all_workers_equal_serial():
     shared = pe.run_all(cfg, workers=2, preps=preps)
     for k in serial:
         assert json.dumps(pe_list(serial[k])) == json.dumps(pe_list(shared[k])), k
+    # the chapter runs groups of seeds in cells of their own: concatenated in order, the whole
+    split = pe.seed_runs(cfg, workers=2, preps=preps, seeds=[0]) + pe.seed_runs(cfg, workers=2, preps=preps, seeds=[1])
+    joined = pe.run_all(cfg, runs=split)
+    for k in serial:
+        assert json.dumps(pe_list(serial[k])) == json.dumps(pe_list(joined[k])), k
     cal = pe.calibration_all(cfg, preps=preps)
     assert json.dumps(cal, default=lambda x: x.tolist()) == json.dumps(pe.calibration_all(cfg, workers=2),
                                                                        default=lambda x: x.tolist())

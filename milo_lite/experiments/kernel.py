@@ -440,10 +440,11 @@ def gp_experiments(cfg: KernelConfig, progress=None, workers: int = 1, parts=("c
     return res
 
 
-def gp_runs(cfg: KernelConfig, arms=GP_ARMS, workers: int | None = 1) -> list:
+def gp_runs(cfg: KernelConfig, arms=GP_ARMS, workers: int | None = 1, seeds=None) -> list:
     """The GP comparison's per-seed runs of ``arms`` (one job per seed and arm, in ``workers``
-    processes). Halves run apart and joined with :func:`parallel.join_arms` equal the whole."""
-    return per_seed(_gp_seed, cfg, workers, "GP runs", arms=tuple(arms))
+    processes), for ``seeds`` of ``cfg`` (None: all). Halves run apart and joined with
+    :func:`parallel.join_arms` equal the whole, and so do groups of seeds concatenated in order."""
+    return per_seed(_gp_seed, cfg, workers, "GP runs", arms=tuple(arms), seeds=seeds)
 
 
 def gp_compare(cfg: KernelConfig, runs: list, progress=None) -> dict:

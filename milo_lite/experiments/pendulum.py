@@ -144,12 +144,14 @@ def _seed_runs(cfg: PendulumMiloConfig, seed: int, arm: str | None = None, prep:
     return r
 
 
-def seed_runs(cfg: PendulumMiloConfig, arms=ARMS, workers: int | None = 1, preps: list | None = None) -> list:
-    """:func:`_seed_runs` of ``arms`` for every seed of ``cfg``, in ``workers`` processes (one job per
-    seed and arm, one torch thread each, the same numbers as a one-thread serial loop; 1: a loop in
-    this process), with a progress bar; ``preps`` (:func:`prepare_all`) saves each job its own fit.
-    Halves run apart and joined with :func:`parallel.join_arms` equal the whole."""
-    return per_seed(_seed_runs, cfg, workers, "MILO runs", arms=tuple(arms), shared=preps)
+def seed_runs(cfg: PendulumMiloConfig, arms=ARMS, workers: int | None = 1, preps: list | None = None,
+              seeds=None) -> list:
+    """:func:`_seed_runs` of ``arms`` for ``seeds`` of ``cfg`` (None: every seed), in ``workers``
+    processes (one job per seed and arm, one torch thread each, the same numbers as a one-thread
+    serial loop; 1: a loop in this process), with a progress bar; ``preps`` (:func:`prepare_all`, one
+    per seed of ``cfg``) saves each job its own fit.  Halves run apart and joined with
+    :func:`parallel.join_arms` equal the whole, and so do groups of seeds concatenated in order."""
+    return per_seed(_seed_runs, cfg, workers, "MILO runs", arms=tuple(arms), shared=preps, seeds=seeds)
 
 
 def run_all(cfg: PendulumMiloConfig, workers: int = 1, preps: list | None = None, runs: list | None = None) -> dict:

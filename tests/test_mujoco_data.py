@@ -14,6 +14,7 @@ import torch
 envs = pytest.importorskip("milo_lite.envs.mujoco", exc_type=ImportError)
 from milo_lite.data import mujoco as md  # noqa: E402
 from milo_lite.data.policies import DataPolicy, SquashedGaussianMLP, load_policies, load_policy  # noqa: E402
+from milo_lite.utils import torch_threads  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 NAMES = list(envs.TASKS)
@@ -284,12 +285,8 @@ def test_make_all_datasets_in_parallel_writes_the_serial_bytes(tmp_path):
             shutil.copytree(ROOT / "data" / t / "policies", data / t / "policies")
             shutil.copy(ROOT / "data" / t / "policies.json", data / t / "policies.json")
         if name == "serial":
-            before = torch.get_num_threads()
-            torch.set_num_threads(1)
-            try:
+            with torch_threads(1):
                 made = {t: md.make_datasets(t, "smoke", seed=0, data_dir=data, **size) for t in tasks}
-            finally:
-                torch.set_num_threads(before)
         else:
             made = md.make_all_datasets(tasks, "smoke", seed=0, data_dir=data, workers=2, threads=1, **size)
         assert {t: sorted(f) for t, f in made.items()} == {t: sorted(md.STREAM) for t in tasks}

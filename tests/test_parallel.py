@@ -8,6 +8,7 @@ import torch
 from milo_lite.experiments import kernel as ke
 from milo_lite.experiments import pendulum as pe
 from milo_lite.parallel import check_runs, join_arms, map_jobs, per_seed
+from milo_lite.utils import torch_threads
 
 
 def _tiny_kernel_cfg():
@@ -19,13 +20,9 @@ def _tiny_kernel_cfg():
 def test_workers_equal_a_one_thread_serial_loop(fn, arms):
     """Whole seeds in a loop, against one job per seed and arm in two workers (what the chapters run)."""
     cfg = _tiny_kernel_cfg()
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         serial = per_seed(fn, cfg, workers=1)
         alone = fn(cfg, 1)                     # no state carried from seed 0 to seed 1
-    finally:
-        torch.set_num_threads(before)
     pooled = per_seed(fn, cfg, workers=2, arms=arms)
     # JSON text: the curves hold NaN between evaluations, and NaN != NaN
     assert json.dumps(pooled, sort_keys=True) == json.dumps(serial, sort_keys=True)
@@ -87,13 +84,9 @@ def test_a_subset_of_seeds_gets_its_own_shared_values_in_order():
 def test_pendulum_run_all_workers_equal_serial():
     cfg = replace(pe.config_for_preset("smoke"), seeds=[0, 1], n_offline=500, ensemble_epochs=2, iterations=2,
                   rollouts_per_iter=10, eval_every=2, eval_episodes=3)
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         serial = pe.run_all(cfg, workers=1)
         whole = pe._seed_runs(cfg, 1)            # both arms in one call, as before the split
-    finally:
-        torch.set_num_threads(before)
     pooled = pe.run_all(cfg, workers=2)
     assert serial.keys() == pooled.keys()
     for k in serial:

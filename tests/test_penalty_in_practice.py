@@ -8,6 +8,7 @@ import torch
 from milo_lite.engine import mmd
 from milo_lite.engine.penalties import loop_penalty_terms, penalty_share
 from milo_lite.experiments import kernel as ke
+from milo_lite.utils import torch_threads
 
 TINY = ke.KernelConfig(seeds=[0], iterations=2, eval_every=1, eval_episodes=3, gp_n_offline=150,
                        gp_hyper_points=60, rollouts_per_iter=8)
@@ -57,13 +58,9 @@ def test_the_script_keeps_the_kernel_chapters_runs_and_their_penalty(data_script
     out = tmp_path / "p.json"
     r = _run_script(sc, out)
     p = r["penalty"]
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)          # as the script's jobs
-    try:
+    with torch_threads(1):   # as the script's jobs
         knr = ke._knr_seed(TINY, 0, "milo")["milo"]["final"]
         gp = ke._gp_seed(TINY, 0, "milo_gp")["milo_gp"]["final"]
-    finally:
-        torch.set_num_threads(before)
     assert p["knr"]["values"] == [knr] and p["gp"]["values"] == [gp]
     assert p["gp_no_penalty"]["values"] != p["gp"]["values"]
     for arm in ke.PENALTY_ARMS:
@@ -104,12 +101,8 @@ def test_the_ensemble_row_keeps_the_practical_chapters_milo_run(data_script, mon
     monkeypatch.setattr(sc.pendulum_exp, "config_for_preset", lambda preset: tiny)
     r = _run_script(sc, tmp_path / "e.json")
     e = r["penalty"]["ensemble"]
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)          # as the script's jobs
-    try:
+    with torch_threads(1):   # as the script's jobs
         chapter = pendulum_exp._seed_runs(tiny, 0, "milo")
-    finally:
-        torch.set_num_threads(before)
     assert json.dumps(e["curves"][0]) == json.dumps(chapter["milo"]) and e["values"] == [chapter["milo"][-1]]
     b, f, lam = e["b"]["mean"], e["mmd"]["mean"], e["lambda"]
     assert lam == tiny.lambda_penalty and 0 < e["share"]["mean"] < 1

@@ -31,8 +31,8 @@ def loop_errors(ens, env, s, a):
 def test_ensemble_calibration_equals_a_loop_over_points_and_member_pairs(prep):
     cal = pe.ensemble_calibration(prep, n_points=50, seed=3)
     assert list(cal) == list(pe.REGIONS)
-    ens, env = prep["ensemble"], prep["env"]
-    off = np.concatenate([prep["offline"]["s"].numpy(), prep["offline"]["a"].numpy()], 1)
+    ens, env = prep.ensemble, prep.env
+    off = np.concatenate([prep.offline["s"].numpy(), prep.offline["a"].numpy()], 1)
     for name, r in cal.items():
         s, a = torch.as_tensor(r["s"]), torch.as_tensor(r["a"])
         assert r["n"] == len(s) == len(r["error"]), name
@@ -50,7 +50,7 @@ def test_ensemble_calibration_equals_a_loop_over_points_and_member_pairs(prep):
     pts = np.concatenate([cal["offline data"]["s"], cal["offline data"]["a"]], 1)
     assert len(pts) == 50 and len(np.unique(pts, axis=0)) == 50
     assert all((off == p).all(1).any() for p in pts)
-    np.testing.assert_array_equal(cal["expert pairs"]["s"], prep["expert"]["s"].float().numpy())
+    np.testing.assert_array_equal(cal["expert pairs"]["s"], prep.expert["s"].float().numpy())
     box_s, box_a = cal["uniform over the box"]["s"], cal["uniform over the box"]["a"]
     assert len(box_s) == 50
     assert np.abs(box_s[:, 0]).max() <= np.pi and np.abs(box_s[:, 1]).max() <= 8 and np.abs(box_a).max() <= 2

@@ -9,6 +9,7 @@ import torch
 
 from milo_lite.experiments import kernel as ke
 from milo_lite.envs.pendulum import Pendulum
+from milo_lite.utils import torch_threads
 
 TINY = ke.KernelConfig(seeds=[0, 1], iterations=2, eval_every=1, eval_episodes=3, gp_n_offline=150,
                        gp_hyper_points=60, rollouts_per_iter=8)
@@ -50,12 +51,8 @@ def test_script_schema_determinism_and_resume(script, tmp_path):
     assert r["offline_rl"]["rl_gp_no_penalty"]["values"] != r["offline_rl"]["rl_gp"]["values"]
     assert not (tmp_path / "a.json.partial.json").exists()
     # a run stopped after seed 0 (its partial file holds seed 0 only) finishes seed 1 alone, in two workers
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)          # as the script's jobs
-    try:
+    with torch_threads(1):   # as the script's jobs
         seed0 = ke.offline_rl_runs(TINY, [0], 1)[0]
-    finally:
-        torch.set_num_threads(before)
     state = {"preset": "smoke", "config": json.loads(json.dumps(r["config"])), "wall_time_s": 1.0, "parts": {"0": seed0}}
     (tmp_path / "b.json.partial.json").write_text(json.dumps(state))
     assert script.main(["--preset", "smoke", "--out", str(b), "--workers", "2", "--no-progress"]) == 0

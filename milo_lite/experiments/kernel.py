@@ -24,7 +24,7 @@ from ..models.gp import (GPModel, Kernel, RFFGP, bayes_beta, effective_dimension
 from ..models.knr import KNRModel
 from ..envs.pendulum import TASKS, Pendulum, uniform_box
 from ..data.pendulum import load_policies, make_datasets
-from .pendulum import run_bc, run_milo
+from .pendulum import PendulumData, draw_expert_pairs, run_bc, run_milo
 from ..parallel import check_runs, in_arm, per_seed
 from ..presets import get_preset
 from .. import stats
@@ -123,7 +123,7 @@ def task_env(task: str) -> Pendulum:
 
 
 def make_data(task: str, cfg: KernelConfig, seed: int, n_offline: int | None = None, behaviour: str | None = None,
-              n_expert: int | None = None, noise: float | None = None) -> dict:
+              n_expert: int | None = None, noise: float | None = None) -> PendulumData:
     """Offline data (limited behaviour), the expert pool and an n_e subsample, as torch tensors."""
     env = task_env(task)
     pols = load_policies(DATA / task)
@@ -132,10 +132,8 @@ def make_data(task: str, cfg: KernelConfig, seed: int, n_offline: int | None = N
     d = make_datasets(env, pols["expert"], beh, n_offline or cfg.n_offline, seed=seed)
     off = {k: torch.as_tensor(v) for k, v in d["offline"].items()}
     pool = {k: torch.as_tensor(v) for k, v in d["expert"].items()}
-    g = torch.Generator().manual_seed(10_000 + seed)
-    idx = torch.randint(len(pool["s"]), (n_expert or cfg.n_expert,), generator=g)
-    return {"env": env, "offline": off, "expert": {k: v[idx] for k, v in pool.items()}, "pool": pool,
-            "policies": pols, "returns": d["returns"]}
+    return PendulumData(env=env, offline=off, expert=draw_expert_pairs(pool, n_expert or cfg.n_expert, seed),
+                        pool=pool, policies=pols, returns=d["returns"])
 
 
 def w_star_norm(env: Pendulum) -> float:
@@ -201,7 +199,7 @@ def _milo_return(prep, cfg, seed, model, use_penalty=True) -> dict:
     return inside the model, and the share of its (true-rollout) actions beyond ``torque_limit``."""
     h, pol = run_milo(prep, cfg, seed, use_penalty, model=model, return_policy=True)
     curve = [r["true_return"] for r in h]
-    env = prep["env"]
+    env = prep.env
     with torch.no_grad():
         g = torch.Generator().manual_seed(12345)
         b = rollout(env, lambda s: pol.act(s, True, g), env.reset(cfg.eval_episodes, g), g)
@@ -227,8 +225,8 @@ def model_return(env: Pendulum, model, policy, n: int, seed: int = 12345) -> flo
 def evaluation_points(d: dict, n_random: int = 2000, seed: int = 0) -> tuple:
     """(s, a) where calibration is checked: offline, expert pool, and uniform over the box."""
     rs, ra = uniform_box(n_random, torch.Generator().manual_seed(seed))
-    s = torch.cat([d["offline"]["s"], d["pool"]["s"], rs])
-    a = torch.cat([d["offline"]["a"], d["pool"]["a"], ra])
+    s = torch.cat([d.offline["s"], d.pool["s"], rs])
+    a = torch.cat([d.offline["a"], d.pool["a"], ra])
     return s, a
 
 
@@ -240,7 +238,7 @@ def calibration(task: str, cfg: KernelConfig, make_model, n_offline: int, draws:
         m = make_model(d, k)
         s, a = evaluation_points(d, seed=k)
         sig = m.sigma(s, a)
-        v = calibration_violations(m.predict_mean(s, a), d["env"].mean_next(s, a), sig, d["env"].cfg.noise_std)
+        v = calibration_violations(m.predict_mean(s, a), d.env.mean_next(s, a), sig, d.env.cfg.noise_std)
         any_viol.append(bool(v.any()))
         point_rate.append(float(v.double().mean()))
         saturated.append(float((sig >= 2).double().mean()))
@@ -260,19 +258,19 @@ def _knr_seed(cfg: KernelConfig, seed: int, arm: str | None = None) -> dict:
     if arm not in (None,) + KNR_ARMS:
         raise ValueError(f"arm must be one of {KNR_ARMS} or None, got {arm!r}")
     d = make_data("pendulum", cfg, seed)
-    m = fit_knr(d["env"], d["offline"], cfg)
+    m = fit_knr(d.env, d.offline, cfg)
     r = {}
     if in_arm(arm, "milo"):
-        c = relative_condition_number(second_moment(d["env"].features(d["pool"]["s"], d["pool"]["a"])),
-                                      second_moment(d["env"].features(d["offline"]["s"], d["offline"]["a"])))
+        c = relative_condition_number(second_moment(d.env.features(d.pool["s"], d.pool["a"])),
+                                      second_moment(d.env.features(d.offline["s"], d.offline["a"])))
         r = {"beta": m.beta, "rcn": c.value,
-             "share_beyond": float((d["pool"]["a"].abs() > cfg.torque_limit + 1e-6).double().mean()),
+             "share_beyond": float((d.pool["a"].abs() > cfg.torque_limit + 1e-6).double().mean()),
              "bc": run_bc(d, seed)}
     for key, pen in (("milo", True), ("milo_no_penalty", False)):
         if in_arm(arm, key):
             r[key] = _milo_return(d, cfg, seed, m, pen)
     if in_arm(arm, "milo"):
-        r["expert"], r["behaviour"] = d["returns"]["expert"], d["returns"]["behaviour"]
+        r["expert"], r["behaviour"] = d.returns["expert"], d.returns["behaviour"]
     return r
 
 
@@ -323,7 +321,7 @@ def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None, worke
         "score": "true return of the last iterate (higher is better)",
     })
     env = task_env(task)
-    cal = {kind: calibration(task, cfg, lambda d, k, kind=kind: fit_knr(d["env"], d["offline"], cfg, kind),
+    cal = {kind: calibration(task, cfg, lambda d, k, kind=kind: fit_knr(d.env, d.offline, cfg, kind),
                              cfg.n_offline, cfg.calibration_draws) for kind in ("theory", "union", "bayes")}
     res["calibration_violation_rate"] = cal[cfg.knr_beta]["violation_rate"]
     res["calibration"] = dict(cal, delta=cfg.delta, union_points=cfg.union_points)
@@ -337,16 +335,16 @@ def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None, worke
 def knr_for(n_o: int, noise: float, cfg: KernelConfig, seed: int = 0, return_states: bool = False):
     """The KNR fitted on n_o transitions of the limited behaviour with scaled noise (for the views)."""
     d = make_data("pendulum", cfg, seed, n_offline=n_o, noise=noise)
-    m = fit_knr(d["env"], d["offline"], cfg)
-    return (m, d["offline"]["s"]) if return_states else m
+    m = fit_knr(d.env, d.offline, cfg)
+    return (m, d.offline["s"]) if return_states else m
 
 
 def gp_for(n_o: int, noise: float, cfg: KernelConfig, seed: int = 0, return_states: bool = False):
     """The GP fitted on n_o transitions of the non-KNR pendulum's behaviour with scaled noise (for the views)."""
     gcfg = replace(cfg, torque_limit=2.0, gp_n_offline=n_o)
     d = make_data("pendulum_nonknr", gcfg, seed, n_offline=n_o, noise=noise)
-    m = fit_gp(d["env"], d["offline"], gcfg, seed)
-    return (m, d["offline"]["s"]) if return_states else m
+    m = fit_gp(d.env, d.offline, gcfg, seed)
+    return (m, d.offline["s"]) if return_states else m
 
 
 def cfg_bayes_knr(cfg: KernelConfig) -> float:
@@ -356,10 +354,10 @@ def cfg_bayes_knr(cfg: KernelConfig) -> float:
 def err_o_curve(task: str, cfg: KernelConfig, env: Pendulum) -> dict:
     """E_{d^pi_e}[min(sigma, 1)] against n_o (Err_o / 8H^2), with Theorem 3's rate sqrt(log(1 + n) / n)."""
     d = make_data(task, cfg, 0, n_offline=max(cfg.n_o_grid))
-    e_s, e_a = d["pool"]["s"], d["pool"]["a"]
+    e_s, e_a = d.pool["s"], d.pool["a"]
     vals, fnorm, igain = [], [], []
     for n in cfg.n_o_grid:
-        off = {k: v[:n] for k, v in d["offline"].items()}
+        off = {k: v[:n] for k, v in d.offline.items()}
         m = fit_knr(env, off, cfg, "theory")
         vals.append(float(m.sigma(e_s, e_a).clamp(max=1).mean()))
         fnorm.append(float(m.feature_norm(e_s, e_a).mean()))
@@ -379,7 +377,7 @@ def knr_sweeps(cfg: KernelConfig, progress=None) -> dict:
             row = {"bc": [], "milo": [], "milo_no_penalty": []}
             for seed in cfg.sweep_seeds:
                 d = make_data("pendulum", cfg, seed, **({"n_expert": v} if axis == "n_e" else {"behaviour": v}))
-                m = fit_knr(d["env"], d["offline"], cfg)
+                m = fit_knr(d.env, d.offline, cfg)
                 row["bc"].append(run_bc(d, seed))
                 row["milo"].append(_milo_return(d, cfg, seed, m, True)["final"])
                 row["milo_no_penalty"].append(_milo_return(d, cfg, seed, m, False)["final"])
@@ -403,12 +401,12 @@ def _gp_seed(cfg: KernelConfig, seed: int, arm: str | None = None) -> dict:
         raise ValueError(f"arm must be one of {GP_ARMS} or None, got {arm!r}")
     gcfg = replace(cfg, torque_limit=2.0)
     d = make_data("pendulum_nonknr", gcfg, seed, n_offline=cfg.gp_n_offline)
-    gp = fit_gp(d["env"], d["offline"], gcfg, seed) if in_arm(arm, "milo_gp") else None
-    knr = fit_knr(d["env"], d["offline"], gcfg, "union")
+    gp = fit_gp(d.env, d.offline, gcfg, seed) if in_arm(arm, "milo_gp") else None
+    knr = fit_knr(d.env, d.offline, gcfg, "union")
     r = {}
     if in_arm(arm, "milo_gp"):
-        s, a = d["pool"]["s"], d["pool"]["a"]
-        truth = d["env"].mean_next(s, a)
+        s, a = d.pool["s"], d.pool["a"]
+        truth = d.env.mean_next(s, a)
         r = {"lengthscales": gp.kernel.lengthscales.tolist(),
              "error_gp": float((gp.predict_mean(s, a) - truth).norm(dim=-1).mean()),
              "error_knr": float((knr.predict_mean(s, a) - truth).norm(dim=-1).mean()),
@@ -417,7 +415,7 @@ def _gp_seed(cfg: KernelConfig, seed: int, arm: str | None = None) -> dict:
         if in_arm(arm, key):
             r[key] = _milo_return(d, gcfg, seed, model, True)
     if in_arm(arm, "milo_gp"):
-        r["expert"], r["behaviour"] = d["returns"]["expert"], d["returns"]["behaviour"]
+        r["expert"], r["behaviour"] = d.returns["expert"], d.returns["behaviour"]
     return r
 
 
@@ -480,9 +478,9 @@ def gp_compare(cfg: KernelConfig, runs: list, progress=None) -> dict:
 
 def _gp_calibration(cfg: KernelConfig) -> dict:
     task, gcfg = "pendulum_nonknr", replace(cfg, torque_limit=2.0)
-    cal = calibration(task, gcfg, lambda d, k: fit_gp(d["env"], d["offline"], gcfg, k), cfg.gp_n_offline,
+    cal = calibration(task, gcfg, lambda d, k: fit_gp(d.env, d.offline, gcfg, k), cfg.gp_n_offline,
                       max(5, cfg.calibration_draws // 2))
-    cal_knr = calibration(task, gcfg, lambda d, k: fit_knr(d["env"], d["offline"], gcfg, "union"), cfg.gp_n_offline,
+    cal_knr = calibration(task, gcfg, lambda d, k: fit_knr(d.env, d.offline, gcfg, "union"), cfg.gp_n_offline,
                           max(5, cfg.calibration_draws // 2))
     return {"calibration_violation_rate": cal["violation_rate"],
             "calibration": {"gp": cal, "knr_misspecified": cal_knr, "delta": cfg.delta,
@@ -492,10 +490,10 @@ def _gp_calibration(cfg: KernelConfig) -> dict:
 def gp_information(task: str, cfg: KernelConfig) -> dict:
     """d* (Nystrom) and information gain against n_o; the scalable GP's error against the exact one."""
     d = make_data(task, cfg, 0, n_offline=max(cfg.n_o_grid))
-    env = d["env"]
-    gp = fit_gp(env, d["offline"], cfg, 0)
+    env = d.env
+    gp = fit_gp(env, d.offline, cfg, 0)
     kern, f, z = gp.kernel, gp_input(env), env.cfg.noise_std
-    x = f(d["offline"]["s"], d["offline"]["a"])
+    x = f(d.offline["s"], d.offline["a"])
     g = torch.Generator().manual_seed(0)
     eig = nystrom_eigenvalues(kern, x[torch.randperm(len(x), generator=g)[:1500]])
     d_star, info, info_eig = [], [], []
@@ -504,16 +502,16 @@ def gp_information(task: str, cfg: KernelConfig) -> dict:
         # E[I_n] ~ sum_k log(1 + n mu_k / zeta^2) from the same eigenvalues; exact log det up to 4000 points
         info_eig.append(float(torch.log1p(n * eig / z**2).sum()))
         if n <= 4000:
-            m = GPModel(kern, f, 2, 1, z, beta=1.0).fit(d["offline"]["s"][:n], d["offline"]["a"][:n],
-                                                        d["offline"]["s_next"][:n])
+            m = GPModel(kern, f, 2, 1, z, beta=1.0).fit(d.offline["s"][:n], d.offline["a"][:n],
+                                                        d.offline["s_next"][:n])
             info.append(m.information_gain())
     # the scalable variant against the exact posterior, at n = gp_n_offline
     n = cfg.gp_n_offline
-    sl = {k: v[:n] for k, v in d["offline"].items()}
+    sl = {k: v[:n] for k, v in d.offline.items()}
     ex = GPModel(kern, f, 2, 1, z, beta=1.0).fit(sl["s"], sl["a"], sl["s_next"])
     rf = RFFGP(kern, f, 2, 1, z, cfg.gp_features, torch.Generator().manual_seed(1), beta=1.0).fit(
         sl["s"], sl["a"], sl["s_next"])
-    s, a = d["pool"]["s"][:2000], d["pool"]["a"][:2000]
+    s, a = d.pool["s"][:2000], d.pool["a"][:2000]
     (m1, v1), (m2, v2) = ex.posterior(s, a), rf.posterior(s, a)
     scale = float((sl["s_next"] - sl["s"]).std())
     return {"n_o": cfg.n_o_grid, "d_star": d_star, "information_gain": info_eig,
@@ -547,16 +545,16 @@ def _rl_seed(cfg: KernelConfig, seed: int, arm: str) -> dict:
         raise ValueError(f"arm must be one of {RL_ARMS}, got {arm!r}")
     gcfg = replace(cfg, torque_limit=2.0)
     d = make_data("pendulum_nonknr", gcfg, seed, n_offline=cfg.gp_n_offline)
-    model = fit_gp(d["env"], d["offline"], gcfg, seed) if "gp" in arm else fit_knr(d["env"], d["offline"], gcfg, "union")
+    model = fit_gp(d.env, d.offline, gcfg, seed) if "gp" in arm else fit_knr(d.env, d.offline, gcfg, "union")
     h, pol = run_milo(d, gcfg, seed, not arm.endswith("no_penalty"), model=model, return_policy=True,
-                      known_cost_fn=pendulum_cost(d["env"]))
+                      known_cost_fn=pendulum_cost(d.env))
     r = {"final": h[-1]["true_return"], "curve": [x["true_return"] for x in h],
          "mean_penalty": float(np.mean([x["mean_penalty"] for x in h])),
-         "model_return": model_return(d["env"], model, pol, cfg.eval_episodes)}
+         "model_return": model_return(d.env, model, pol, cfg.eval_episodes)}
     out = {arm: r}
     if arm == RL_ARMS[0]:
-        out["behaviour"] = d["returns"]["behaviour"]
-        out["expert"] = d["returns"]["expert"]
+        out["behaviour"] = d.returns["behaviour"]
+        out["expert"] = d.returns["expert"]
     return out
 
 
@@ -603,16 +601,16 @@ def _penalty_seed(cfg: KernelConfig, seed: int, arm: str) -> dict:
     if arm == "knr":
         run_cfg = cfg
         d = make_data("pendulum", cfg, seed)
-        model = fit_knr(d["env"], d["offline"], cfg)
+        model = fit_knr(d.env, d.offline, cfg)
     else:
         run_cfg = replace(cfg, torque_limit=2.0)
         d = make_data("pendulum_nonknr", run_cfg, seed, n_offline=cfg.gp_n_offline)
-        model = fit_gp(d["env"], d["offline"], run_cfg, seed)
+        model = fit_gp(d.env, d.offline, run_cfg, seed)
     use_penalty = arm != "gp_no_penalty"
     h = run_milo(d, run_cfg, seed, use_penalty, model=model)
     return {arm: {"final": h[-1]["true_return"], "curve": [x["true_return"] for x in h],
                   **loop_penalty_terms(h, run_cfg.lambda_penalty)},
-            f"{arm}_references": {"expert": d["returns"]["expert"], "behaviour": d["returns"]["behaviour"]}}
+            f"{arm}_references": {"expert": d.returns["expert"], "behaviour": d.returns["behaviour"]}}
 
 
 def penalty_runs(cfg: KernelConfig, seeds, workers: int | None = 1) -> list:

@@ -59,41 +59,68 @@ def config_for_preset(preset: str | None = None) -> PendulumMiloConfig:
                               ensemble_epochs=300, iterations=300, rollouts_per_iter=400)
 
 
-def prepare(cfg: PendulumMiloConfig, seed: int, policy_dir=POLICY_DIR) -> dict:
+@dataclass
+class PendulumData:
+    """One seed's pendulum data, what the KNR, GP and ensemble chapters read
+    (:func:`kernel.make_data`, and :func:`prepare` with the fitted ensemble)."""
+
+    env: Pendulum
+    """The simulator, whose exact mean dynamics are the chapters' truth."""
+    offline: dict
+    """The offline transitions from the behaviour policy: tensors ``s``, ``a``, ``s_next`` (N, .)."""
+    expert: dict
+    """The n_e expert pairs the cost and BC read (:func:`draw_expert_pairs` from ``pool``)."""
+    pool: dict
+    """The whole expert pool (100 trajectories): where the models' errors on expert states are measured."""
+    policies: dict
+    """The committed policies by name (``expert``, ``behaviour_50``, ...)."""
+    returns: dict
+    """Mean returns of the ``expert`` and the ``behaviour`` policy, from the collected episodes."""
+    ensemble: DynamicsEnsemble | None = None
+    """The dynamics ensemble fitted on ``offline`` (:func:`prepare`); None from :func:`kernel.make_data`."""
+
+
+def draw_expert_pairs(pool: dict, n: int, seed: int) -> dict:
+    """``n`` expert transitions drawn uniformly with replacement from ``pool`` (tensors), from a
+    stream of their own (``10_000 + seed``, not the policy initialisation's)."""
+    g = torch.Generator().manual_seed(10_000 + seed)
+    idx = torch.randint(len(pool["s"]), (n,), generator=g)
+    return {k: v[idx] for k, v in pool.items()}
+
+
+def prepare(cfg: PendulumMiloConfig, seed: int, policy_dir=POLICY_DIR) -> PendulumData:
     """Data and a fitted ensemble for one seed (strictly from the committed policies)."""
     env = Pendulum()
     pols = load_policies(policy_dir)
     d = make_datasets(env, pols["expert"], pols["behaviour_50"], cfg.n_offline, seed=seed)
-    g = torch.Generator().manual_seed(10_000 + seed)
-    pool = d["expert"]
-    idx = torch.randint(len(pool["s"]), (cfg.n_expert,), generator=g).numpy()
     off = {k: torch.as_tensor(v) for k, v in d["offline"].items()}
-    exp = {k: torch.as_tensor(v[idx]) for k, v in pool.items()}
+    pool = {k: torch.as_tensor(v) for k, v in d["expert"].items()}
     ens = DynamicsEnsemble(2, 1, cfg.ensemble_members, cfg.ensemble_hidden,
                            member_seeds=[100 * seed + k for k in range(cfg.ensemble_members)])
     fit_ensemble(ens, off["s"], off["a"], off["s_next"],
                  EnsembleFitConfig(epochs=cfg.ensemble_epochs, lr=1e-3, patience=5, split_seed=seed))
-    return {"env": env, "offline": off, "expert": exp, "ensemble": ens, "policies": pols, "returns": d["returns"]}
+    return PendulumData(env=env, offline=off, expert=draw_expert_pairs(pool, cfg.n_expert, seed), pool=pool,
+                        policies=pols, returns=d["returns"], ensemble=ens)
 
 
-def run_bc(prep: dict, seed: int, data: str = "expert", epochs: int = 300) -> float:
-    s, a = prep["expert"]["s"], prep["expert"]["a"]
+def run_bc(prep: PendulumData, seed: int, data: str = "expert", epochs: int = 300) -> float:
+    s, a = prep.expert["s"], prep.expert["a"]
     if data == "offline_expert":
-        s, a = torch.cat([s, prep["offline"]["s"]]), torch.cat([a, prep["offline"]["a"]])
-        epochs = max(1, epochs * len(prep["expert"]["s"]) // len(s))     # same number of gradient steps
+        s, a = torch.cat([s, prep.offline["s"]]), torch.cat([a, prep.offline["a"]])
+        epochs = max(1, epochs * len(prep.expert["s"]) // len(s))     # same number of gradient steps
     pol = new_policy(torch.Generator().manual_seed(seed))
     behaviour_cloning(pol, s, a, BCConfig(loss="nll", epochs=epochs), torch.Generator().manual_seed(seed))
-    return evaluate_policy(prep["env"], pol)["mean"]
+    return evaluate_policy(prep.env, pol)["mean"]
 
 
-def run_milo(prep: dict, cfg: PendulumMiloConfig, seed: int, use_penalty: bool = True, out_dir=None,
+def run_milo(prep: PendulumData, cfg: PendulumMiloConfig, seed: int, use_penalty: bool = True, out_dir=None,
              model=None, return_policy: bool = False, known_cost_fn=None):
     """MILO on ``prep``'s data with ``model`` (default: its ensemble; a KNR or GP model works alike);
     with ``known_cost_fn`` offline RL in the same loop (that cost in place of the discriminator's, and
     no expert data: no BC term, no rollouts started from expert states).
 
     Returns the history (and the final policy with ``return_policy``)."""
-    env = prep["env"]
+    env = prep.env
     pol = new_policy(torch.Generator().manual_seed(seed), log_std_init=-0.5)
     val = ValueFunction(2, hidden=(64, 64), features=PendulumFeatures(),
                         generator=torch.Generator().manual_seed(seed + 1))
@@ -108,7 +135,7 @@ def run_milo(prep: dict, cfg: PendulumMiloConfig, seed: int, use_penalty: bool =
                       lambda_penalty=cfg.lambda_penalty, use_penalty=use_penalty, seed=seed, progress=False,
                       npg=NPGConfig(max_kl=0.02, bc_coef=0.0 if rl else 0.1), **rl,
                       pg=PGConfig(gamma=0.99, gae_lambda=0.95, value_epochs=5, value_lr=1e-3, value_batch=256))
-    m = Milo(prep["ensemble"] if model is None else model, prep["offline"], prep["expert"], pol, val, mcfg, eval_fn=evaluate, out_dir=out_dir,
+    m = Milo(prep.ensemble if model is None else model, prep.offline, prep.expert, pol, val, mcfg, eval_fn=evaluate, out_dir=out_dir,
              cost_input_fn=cost_input, known_cost_fn=known_cost_fn)
     h = m.run()
     return (h, pol) if return_policy else h
@@ -122,7 +149,7 @@ def prepare_all(cfg: PendulumMiloConfig, workers: int | None = 1) -> list:
     return per_seed(prepare, cfg, workers, "data and ensembles")
 
 
-def _seed_runs(cfg: PendulumMiloConfig, seed: int, arm: str | None = None, prep: dict | None = None) -> dict:
+def _seed_runs(cfg: PendulumMiloConfig, seed: int, arm: str | None = None, prep: PendulumData | None = None) -> dict:
     """One seed: BC on the expert pairs and on offline + expert, MILO's true-return curve with and
     without the penalty, and the expert's and behaviour policy's returns.
 
@@ -139,8 +166,8 @@ def _seed_runs(cfg: PendulumMiloConfig, seed: int, arm: str | None = None, prep:
         if in_arm(arm, key):
             r[key] = [h["true_return"] for h in run_milo(prep, cfg, seed, pen)]
     if in_arm(arm, "milo"):
-        r["expert"] = evaluate_policy(prep["env"], prep["policies"]["expert"])["mean"]
-        r["behaviour"] = evaluate_policy(prep["env"], prep["policies"]["behaviour_50"], deterministic=False)["mean"]
+        r["expert"] = evaluate_policy(prep.env, prep.policies["expert"])["mean"]
+        r["behaviour"] = evaluate_policy(prep.env, prep.policies["behaviour_50"], deterministic=False)["mean"]
     return r
 
 
@@ -169,7 +196,7 @@ def run_all(cfg: PendulumMiloConfig, workers: int = 1, preps: list | None = None
 REGIONS = ("offline data", "expert pairs", "uniform over the box")
 
 
-def ensemble_calibration(prep: dict, n_points: int = 2000, seed: int = 0) -> dict:
+def ensemble_calibration(prep: PendulumData, n_points: int = 2000, seed: int = 0) -> dict:
     """Is the ensemble's disagreement a calibrated sigma?  Checked as the KNR's and GP's are, against
     the pendulum's exact mean dynamics, per region of (s, a): offline pairs, the expert pairs, and
     uniform draws over the box.  Per point: the model's error ||mean_i g_i(s, a) - E[s' | s, a]||_2,
@@ -177,12 +204,12 @@ def ensemble_calibration(prep: dict, n_points: int = 2000, seed: int = 0) -> dic
     region: the share of points whose error exceeds D, the factor c that D needs to cover 95% of
     the errors (c * D >= error), the Spearman rank correlation of D with the error, medians; and the
     points themselves (s, a)."""
-    env, ens = prep["env"], prep["ensemble"]
+    env, ens = prep.env, prep.ensemble
     g = torch.Generator().manual_seed(seed)
-    off = torch.randperm(len(prep["offline"]["s"]), generator=g)[:n_points]
+    off = torch.randperm(len(prep.offline["s"]), generator=g)[:n_points]
     box_s, box_a = uniform_box(n_points, g, env.cfg.max_torque)
-    points = {REGIONS[0]: (prep["offline"]["s"][off], prep["offline"]["a"][off]),
-              REGIONS[1]: (prep["expert"]["s"], prep["expert"]["a"]),
+    points = {REGIONS[0]: (prep.offline["s"][off], prep.offline["a"][off]),
+              REGIONS[1]: (prep.expert["s"], prep.expert["a"]),
               REGIONS[2]: (box_s, box_a)}
     out = {}
     for name, (s, a) in points.items():
@@ -224,8 +251,8 @@ def _penalty_seed(cfg: PendulumMiloConfig, seed: int) -> dict:
     return {"ensemble": {"final": h[-1]["true_return"], "curve": [x["true_return"] for x in h],
                          **loop_penalty_terms(h, cfg.lambda_penalty)},
             "ensemble_references": {
-                "expert": evaluate_policy(prep["env"], prep["policies"]["expert"])["mean"],
-                "behaviour": evaluate_policy(prep["env"], prep["policies"]["behaviour_50"], deterministic=False)["mean"]}}
+                "expert": evaluate_policy(prep.env, prep.policies["expert"])["mean"],
+                "behaviour": evaluate_policy(prep.env, prep.policies["behaviour_50"], deterministic=False)["mean"]}}
 
 
 def penalty_runs(cfg: PendulumMiloConfig, seeds, workers: int | None = 1) -> list:

@@ -124,6 +124,19 @@ def driver(profile: str):
     return webdriver.Chrome(service=Service("/usr/bin/chromedriver"), options=opts)
 
 
+def visit(drv, url: str):
+    """The page's check result, loading it once more if the script times out (a redirect page can
+    navigate away under it); None if it times out again."""
+    from selenium.common.exceptions import TimeoutException
+    for _ in range(2):
+        drv.get(url)
+        try:
+            return drv.execute_async_script(CHECK_JS)
+        except TimeoutException:
+            pass
+    return None
+
+
 def main(*argv: str) -> int:
     static_only = "--static" in argv
     args = [a for a in argv if a != "--static"]
@@ -145,8 +158,11 @@ def main(*argv: str) -> int:
         drv.set_script_timeout(60)
         try:
             for page in pages:
-                drv.get(base + page)
-                r = drv.execute_async_script(CHECK_JS)
+                r = visit(drv, base + page)
+                if r is None:
+                    print(f"FAIL {page}: the page's check script timed out twice (60 s each)")
+                    failures.append(page)
+                    continue
                 logs = [e for e in drv.get_log("browser") if e["level"] == "SEVERE"]
                 problems = []
                 if r["broken_images"]:

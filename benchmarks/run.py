@@ -304,17 +304,43 @@ def bench_milo_iteration(ens, s, a) -> dict:
             "target": "<= 5 s", "samples": NPG_SAMPLES}
 
 
+def bench_worker_pool(calls: int = 4) -> list:
+    """Seconds per ``map_jobs`` call of two small pendulum jobs in two workers, as a chapter's cells
+    make them: the kept pool (started once) against a pool started for every call (before the pool
+    was kept).  The jobs are cheap, so the difference is the workers' start (spawn, torch's import)."""
+    from milo_lite.experiments import pendulum as pe
+    from milo_lite.parallel import map_jobs, shutdown_workers
+
+    jobs = [("smoke",), ("smoke",)]
+
+    def run(fresh: bool) -> float:
+        shutdown_workers()
+        t = time.perf_counter()
+        for _ in range(calls):
+            if fresh:
+                shutdown_workers()
+            map_jobs(pe.config_for_preset, jobs, workers=2)
+        shutdown_workers()
+        return (time.perf_counter() - t) / calls
+
+    fresh, kept = run(True), run(False)
+    return [{"name": "worker_pool_call_seconds", "ours": kept, "reference": fresh, "ratio": fresh / kept,
+             "unit": "s", "calls": calls}]
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", required=True)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--only", choices=["bf16_emulation"], help="run one group of rows (and the machine rates)")
+    ap.add_argument("--only", choices=["bf16_emulation", "workers"], help="run one group of rows (and the machine rates)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     t0 = time.time()
     rates = machine_rates()
     if args.only == "bf16_emulation":
         rows = bench_bf16_emulation()
+    elif args.only == "workers":
+        rows = bench_worker_pool()
     else:
         rows = bench_training(rates)
         rows += bench_accuracy()
@@ -323,6 +349,7 @@ def main(argv=None) -> int:
         ens, s, a = fitted_ensemble()
         rows += bench_rollouts(ens, s, a)
         rows.append(bench_milo_iteration(ens, s, a))
+        rows += bench_worker_pool()
     out = {"command": command_line(), "threads": args.threads, "machine_rates": rates, "rows": rows,
            "wall_time_s": time.time() - t0, "versions": versions()}
     write_json_atomic(args.out, out)

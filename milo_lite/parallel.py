@@ -8,6 +8,9 @@ parent's torch and OpenMP state mid-flight.
 from __future__ import annotations
 
 import os
+import sys
+import threading
+import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from multiprocessing import get_context
 
@@ -22,30 +25,68 @@ def available_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def _set_threads(n: int) -> None:
-    torch.set_num_threads(n)
+def _call(threads: int, fn, *args):
+    # set on every job, not once per worker: a worker outlives the call that started it
+    torch.set_num_threads(threads)
+    return fn(*args)
+
+
+def _exit_with_parent(parent: int) -> None:
+    # a kept worker waits for jobs between calls; if its parent is killed it would wait for ever
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+_POOL: dict = {}   # at most one live pool, {key: pool}, kept across calls
+
+
+def _pool(workers: int) -> ProcessPoolExecutor:
+    """A pool of ``workers`` spawned processes, started once and reused: starting one costs each
+    worker its imports (torch, seconds), which a chapter would otherwise pay in every cell.  A
+    worker holds what it was started with, so a changed environment, directory or path starts anew."""
+    key = (workers, os.getcwd(), tuple(sorted(os.environ.items())), tuple(sys.path))
+    if key not in _POOL:
+        shutdown_workers()
+        _POOL[key] = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_exit_with_parent,
+                                         initargs=(os.getpid(),))
+    return _POOL[key]
+
+
+def shutdown_workers(wait: bool = True) -> None:
+    """Stop the worker processes that :func:`map_jobs` keeps (they also stop when this process exits)."""
+    while _POOL:
+        _POOL.popitem()[1].shutdown(wait=wait, cancel_futures=True)
 
 
 def map_jobs(fn, jobs, workers: int | None = 1, threads: int = 1, progress: bool = False, desc: str | None = None) -> list:
     """``[fn(*job) for job in jobs]``, each call with ``threads`` torch threads, in at most ``workers``
     processes (None: one per core, at most one per job; 1: in this process).  ``fn`` must be a
-    module-level function (workers import it); ``progress`` shows a bar over finished jobs."""
+    module-level function (workers import it); ``progress`` shows a bar over finished jobs.  The
+    worker processes are kept for the next call (:func:`shutdown_workers` stops them); a job must
+    not rely on state another job leaves in its process."""
     jobs = [tuple(j) for j in jobs]
     integer(threads, "threads", 1, 1024)
     workers = min(len(jobs), available_cores()) if workers is None else integer(workers, "workers", 1, 1024)
     if workers <= 1 or len(jobs) <= 1:
         before = torch.get_num_threads()
         try:
-            _set_threads(threads)
+            torch.set_num_threads(threads)
             return [fn(*j) for j in tqdm(jobs, desc=desc, disable=not progress)]
         finally:
             torch.set_num_threads(before)
     out = [None] * len(jobs)
-    with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=get_context("spawn"), initializer=_set_threads,
-                             initargs=(threads,)) as pool:
-        futures = {pool.submit(fn, *j): i for i, j in enumerate(jobs)}
+    pool = _pool(min(workers, len(jobs)))
+    futures = {pool.submit(_call, threads, fn, *j): i for i, j in enumerate(jobs)}
+    try:
         for f in tqdm(as_completed(futures), total=len(jobs), desc=desc, disable=not progress):
             out[futures[f]] = f.result()
+    except BaseException:   # a failed job or an interrupt: drop the pool, its running jobs end on their own
+        shutdown_workers(wait=False)
+        raise
     return out
 
 

@@ -1,5 +1,6 @@
 """Per-seed jobs in worker processes give the numbers of a serial loop (with the same torch threads)."""
 import json
+import os
 from dataclasses import replace
 
 import pytest
@@ -7,7 +8,8 @@ import torch
 
 from milo_lite.experiments import kernel as ke
 from milo_lite.experiments import pendulum as pe
-from milo_lite.parallel import check_runs, join_arms, map_jobs, per_seed
+from milo_lite import parallel
+from milo_lite.parallel import check_runs, join_arms, map_jobs, per_seed, shutdown_workers
 from milo_lite.utils import torch_threads
 
 
@@ -121,3 +123,24 @@ def test_map_jobs_checks_workers_and_keeps_threads():
     assert map_jobs(divmod, [(7, 2), (9, 4)], workers=1, threads=1) == [(3, 1), (2, 1)]
     assert torch.get_num_threads() == before
     assert map_jobs(divmod, [(7, 2), (9, 4), (5, 5)], workers=2) == [(3, 1), (2, 1), (1, 0)]
+
+
+def test_workers_are_kept_and_restarted_when_the_environment_changes(monkeypatch):
+    """The pool outlives a call (no second start), yet a job sees what a fresh worker would: the
+    threads asked for, the environment and directory of the call, and a failed job does not stick."""
+    shutdown_workers()
+    first = set(map_jobs(os.getpid, [()] * 4, workers=2))
+    assert os.getpid() not in first and len(parallel._POOL) == 1
+    assert set(map_jobs(os.getpid, [()] * 4, workers=2)) <= first            # the same processes
+    assert map_jobs(torch.set_num_threads, [(3,), (3,)], workers=2) == [None, None]
+    assert map_jobs(torch.get_num_threads, [()] * 4, workers=2, threads=1) == [1] * 4   # set per job
+    monkeypatch.setenv("MILO_POOL_TEST", "on")
+    assert map_jobs(os.getenv, [("MILO_POOL_TEST",)] * 2, workers=2) == ["on", "on"]
+    assert not set(map_jobs(os.getpid, [()] * 2, workers=2)) & first           # started anew
+    with pytest.raises(ZeroDivisionError):
+        map_jobs(divmod, [(1, 0), (2, 1)], workers=2)
+    assert not parallel._POOL                                                   # dropped ...
+    assert map_jobs(divmod, [(7, 2), (9, 4)], workers=2) == [(3, 1), (2, 1)]   # ... and started again
+    shutdown_workers()
+    assert not parallel._POOL
+

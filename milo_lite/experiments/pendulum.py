@@ -7,7 +7,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.stats import spearmanr
 
 from ..engine.bc import BCConfig, behaviour_cloning
 from ..models.coverage import gaussian_l1
@@ -204,6 +203,8 @@ def ensemble_calibration(prep: PendulumData, n_points: int = 2000, seed: int = 0
     region: the share of points whose error exceeds D, the factor c that D needs to cover 95% of
     the errors (c * D >= error), the Spearman rank correlation of D with the error, medians; and the
     points themselves (s, a)."""
+    from scipy.stats import spearmanr   # here, not at the top: scipy.stats adds seconds to every worker's start
+
     env, ens = prep.env, prep.ensemble
     g = torch.Generator().manual_seed(seed)
     off = torch.randperm(len(prep.offline["s"]), generator=g)[:n_points]

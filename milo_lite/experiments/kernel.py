@@ -23,8 +23,8 @@ from ..io import read_json
 from ..models.gp import (GPModel, Kernel, RFFGP, bayes_beta, effective_dimension, fit_hyperparameters, nystrom_eigenvalues)
 from ..models.knr import KNRModel
 from ..envs.pendulum import TASKS, Pendulum, uniform_box
-from ..data.pendulum import load_policies, make_datasets
-from .pendulum import PendulumData, draw_expert_pairs, run_bc, run_milo
+from ..data.pendulum import load_policies
+from .pendulum import PendulumData, pendulum_data, run_bc, run_milo
 from ..parallel import check_runs, in_arm, per_seed
 from ..presets import get_preset
 from .. import stats
@@ -129,11 +129,7 @@ def make_data(task: str, cfg: KernelConfig, seed: int, n_offline: int | None = N
     pols = load_policies(DATA / task)
     beh = LimitedPolicy(pols[behaviour or cfg.behaviour], cfg.torque_limit,
                         cfg.behaviour_noise if noise is None else noise)
-    d = make_datasets(env, pols["expert"], beh, n_offline or cfg.n_offline, seed=seed)
-    off = {k: torch.as_tensor(v) for k, v in d["offline"].items()}
-    pool = {k: torch.as_tensor(v) for k, v in d["expert"].items()}
-    return PendulumData(env=env, offline=off, expert=draw_expert_pairs(pool, n_expert or cfg.n_expert, seed),
-                        pool=pool, policies=pols, returns=d["returns"])
+    return pendulum_data(env, pols, beh, n_offline or cfg.n_offline, n_expert or cfg.n_expert, seed)
 
 
 def w_star_norm(env: Pendulum) -> float:

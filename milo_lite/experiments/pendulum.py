@@ -87,19 +87,26 @@ def draw_expert_pairs(pool: dict, n: int, seed: int) -> dict:
     return {k: v[idx] for k, v in pool.items()}
 
 
-def prepare(cfg: PendulumMiloConfig, seed: int, policy_dir=POLICY_DIR) -> PendulumData:
-    """Data and a fitted ensemble for one seed (strictly from the committed policies)."""
-    env = Pendulum()
-    pols = load_policies(policy_dir)
-    d = make_datasets(env, pols["expert"], pols["behaviour_50"], cfg.n_offline, seed=seed)
+def pendulum_data(env: Pendulum, policies: dict, behaviour, n_offline: int, n_expert: int, seed: int) -> PendulumData:
+    """``n_offline`` transitions of ``behaviour``, the expert pool and ``n_expert`` pairs drawn from
+    it (:func:`draw_expert_pairs`), as torch tensors."""
+    d = make_datasets(env, policies["expert"], behaviour, n_offline, seed=seed)
     off = {k: torch.as_tensor(v) for k, v in d["offline"].items()}
     pool = {k: torch.as_tensor(v) for k, v in d["expert"].items()}
+    return PendulumData(env=env, offline=off, expert=draw_expert_pairs(pool, n_expert, seed), pool=pool,
+                        policies=policies, returns=d["returns"])
+
+
+def prepare(cfg: PendulumMiloConfig, seed: int, policy_dir=POLICY_DIR) -> PendulumData:
+    """Data and a fitted ensemble for one seed (strictly from the committed policies)."""
+    pols = load_policies(policy_dir)
+    data = pendulum_data(Pendulum(), pols, pols["behaviour_50"], cfg.n_offline, cfg.n_expert, seed)
     ens = DynamicsEnsemble(2, 1, cfg.ensemble_members, cfg.ensemble_hidden,
                            member_seeds=[100 * seed + k for k in range(cfg.ensemble_members)])
+    off = data.offline
     fit_ensemble(ens, off["s"], off["a"], off["s_next"],
                  EnsembleFitConfig(epochs=cfg.ensemble_epochs, lr=1e-3, patience=5, split_seed=seed))
-    return PendulumData(env=env, offline=off, expert=draw_expert_pairs(pool, cfg.n_expert, seed), pool=pool,
-                        policies=pols, returns=d["returns"], ensemble=ens)
+    return replace(data, ensemble=ens)
 
 
 def run_bc(prep: PendulumData, seed: int, data: str = "expert", epochs: int = 300) -> float:

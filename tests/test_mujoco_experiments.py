@@ -497,6 +497,34 @@ def test_offline_rl_charges_the_simulators_reward_and_no_expert_data_reaches_its
     assert not torch.equal(final_policy("milo", other)[0], final_policy("milo", prep.expert)[0])
 
 
+def test_the_known_cost_clipped_to_the_data_is_the_data_s_cost_and_no_lower(fake_hopper_data):
+    """--known-cost-range data: on the offline transitions the cost unchanged, its bounds the min and
+    max of c there; a predicted state beyond the data (velocities scaled up) pays no more than the
+    data's best; the run records the range; an imitation method refuses the option."""
+    cfg, variant = mx.variant_config("Hopper", "smoke", known_cost_range="data")
+    assert variant == "known_cost_range_data" and cfg.known_cost_range == "data"
+    assert mx.variant_config("Hopper", "smoke", known_cost_range="none") == (mx.config_for("Hopper", "smoke"), "main")
+    with pytest.raises(ValueError, match="known_cost_range"):
+        mx.variant_config("Hopper", "smoke", known_cost_range="wide")
+    prep = mx.prepare("Hopper", replace(cfg, iterations=2), 0, "smoke", fake_hopper_data)
+    s, a, s2 = prep.offline["s"], prep.offline["a"], prep.offline["s_next"]
+    raw, r_ref = mx.known_cost("Hopper", prep.offline)
+    clipped, r_ref2 = mx.known_cost("Hopper", prep.offline, cost_range="data")
+    assert r_ref2 == r_ref and raw.range is None
+    c = raw(s, a, s2)
+    assert clipped.range == pytest.approx((float(c.min()), float(c.max())), rel=1e-5)
+    torch.testing.assert_close(clipped(s, a, s2), c)
+    far = s2 * 30.0                                   # a model that runs off: rewards the data never shows
+    c_far = raw(s, a, far)
+    lo, hi = clipped.range
+    assert (c_far < lo).any() and (c_far > hi).any()  # so the clip below has work to do
+    torch.testing.assert_close(clipped(s, a, far), c_far.clamp(lo, hi))
+    out = mx.run_milo(prep, replace(cfg, iterations=2, eval_episodes=1), 0, "rl")
+    assert out["known_cost"]["range"] == [lo, hi]
+    with pytest.raises(ValueError, match="known_cost_range"):
+        mx.run("Hopper", "milo", 0, "smoke", data_dir=fake_hopper_data, cfg=cfg)
+
+
 def test_offline_rl_summary_pairs_each_penalty_ablation():
     def r(m, seed, score):
         return {"seed": seed, "method": m, "expert_return": 1.0, "curve": [],

@@ -105,9 +105,14 @@ class ReproConfig:
     rff_kind: str = "gaussian"
     """MMD features: 'gaussian' (the paper's RBF kernel) or 'uniform' (the authors' frequencies, the
     cost scale for which the paper's lambda table was set)."""
+    known_cost_range: str = "none"
+    """Offline RL's known cost on a model step: 'none' (the task's reward at the predicted state, as
+    large as the model makes it) or 'data' (clipped to the range the cost takes on the offline
+    transitions, so that no predicted state pays more than the best the data shows)."""
 
 
 STATE_NORM_RULES = ("fixed", "expert")
+KNOWN_COST_RANGES = ("none", "data")
 FIXED_STATE_NORM = 1e3
 
 
@@ -214,6 +219,9 @@ class Variant:
     rff_kind: str | None = field(default=None, metadata={"choices": RFF_KINDS, "flag": "--rff"})
     """MMD random-feature frequencies: 'gaussian' (the default, the paper's RBF kernel) or 'uniform' (the
     authors' code); results go to <preset>/rff_uniform/"""
+    known_cost_range: str | None = field(default=None, metadata={"choices": KNOWN_COST_RANGES})
+    """offline RL's known cost as the model predicts it ('none', the default) or clipped to the range it
+    takes on the offline transitions ('data'); results go to <preset>/known_cost_range_data/"""
 
     def apply(self, task: str, preset: str | None) -> tuple:
         """(the preset's config with this change, the variant's folder name)."""
@@ -226,13 +234,16 @@ def variant_config(task: str, preset: str | None, *, offline: str = "main", n_ex
                    ensemble_epochs: int | None = None, iterations: int | None = None,
                    samples_per_iter: int | None = None, fill_samples: bool = False,
                    clip_actions: bool = False, state_norm: str | None = None, rff_kind: str | None = None,
-                   plain_step: bool = False, cg_damping: float | None = None) -> tuple:
+                   plain_step: bool = False, cg_damping: float | None = None,
+                   known_cost_range: str | None = None) -> tuple:
     """The preset's config with one experiment's change, and the variant's folder name ('main' if none)."""
     cfg = base = config_for(task, preset)
     if state_norm is not None and state_norm not in STATE_NORM_RULES:
         raise ValueError(f"state_norm must be one of {STATE_NORM_RULES}, got {state_norm!r}")
     if rff_kind is not None and rff_kind not in RFF_KINDS:
         raise ValueError(f"rff_kind must be one of {RFF_KINDS}, got {rff_kind!r}")
+    if known_cost_range is not None and known_cost_range not in KNOWN_COST_RANGES:
+        raise ValueError(f"known_cost_range must be one of {KNOWN_COST_RANGES}, got {known_cost_range!r}")
     if lambda_penalty is not None:
         check_lambda(lambda_penalty)     # before an ensemble fit, not after it
     # every budget is bounded here, before any data is read or any ensemble fitted
@@ -289,6 +300,9 @@ def variant_config(task: str, preset: str | None, *, offline: str = "main", n_ex
     if rff_kind is not None and rff_kind != base.rff_kind:
         cfg = replace(cfg, rff_kind=rff_kind)
         parts.append(f"rff_{rff_kind}")
+    if known_cost_range is not None and known_cost_range != base.known_cost_range:
+        cfg = replace(cfg, known_cost_range=known_cost_range)
+        parts.append(f"known_cost_range_{known_cost_range}")
     if lambda_penalty is not None and lambda_penalty != PAPER_LAMBDA[get_task(task).name]:
         parts.append(f"lambda{lambda_penalty:g}")
     else:
@@ -329,12 +343,14 @@ def check_loop_method(method: str) -> None:
         raise ValueError(f"method {method!r} does not run the MILO loop; expected one of {LOOP_METHODS}")
 
 
-def known_cost(task: str, offline: dict, batch_size: int = 65536) -> tuple:
+def known_cost(task: str, offline: dict, batch_size: int = 65536, cost_range: str = "none") -> tuple:
     """(c, r_ref): offline RL's known cost c(s, a, s') = -r(s, a, s') / r_ref, r the task's reward
     (the simulator's, in torch: :func:`milo_lite.envs.mujoco.reward_fn`) and r_ref the
     ``RL_REWARD_QUANTILE`` quantile of r over the offline transitions. c is about -1 at the best
     rewards the data shows, the size of MILO's clamped cost, so b on [0, 1] weighs alike; it stays
-    negative where r > 0, so that surviving pays, as the healthy bonus makes it in the simulator."""
+    negative where r > 0, so that surviving pays, as the healthy bonus makes it in the simulator.
+    ``cost_range`` 'data' clips c to [min, max] of c over the offline transitions, held as c.range
+    (None unclipped)."""
     reward = reward_fn(task)
     s, a, s2 = offline["s"], offline["a"], offline["s_next"]
     r = torch.cat([reward(s[i:i + batch_size], a[i:i + batch_size], s2[i:i + batch_size])
@@ -345,7 +361,16 @@ def known_cost(task: str, offline: dict, batch_size: int = 65536) -> tuple:
     if not r_ref > 0:
         raise ValueError(f"{task}: the {RL_REWARD_QUANTILE} quantile of the offline rewards is {r_ref}; the cost "
                          "-r / r_ref needs it > 0")
-    return (lambda s, a, s_next: -reward(s, a, s_next) / r_ref), r_ref
+    if cost_range not in KNOWN_COST_RANGES:
+        raise ValueError(f"cost_range must be one of {KNOWN_COST_RANGES}, got {cost_range!r}")
+    bounds = (float(-r.max() / r_ref), float(-r.min() / r_ref)) if cost_range == "data" else None
+
+    def cost(s, a, s_next):
+        c = -reward(s, a, s_next) / r_ref
+        return c if bounds is None else c.clamp(*bounds)
+
+    cost.range = bounds
+    return cost, r_ref
 
 
 def policy_hidden(method: str, cfg) -> tuple:
@@ -631,7 +656,7 @@ def run_milo(prep: Prepared, cfg: ReproConfig, seed: int, method: str = "milo", 
     val = ValueFunction(spec.obs_dim, cfg.value_hidden, generator=torch.Generator().manual_seed(seed + 1))
     use_penalty, rl = not method.endswith("no_penalty"), is_rl(method)
     lam = penalty_weight(task, cfg, method)
-    cost_fn, r_ref = known_cost(task, prep.offline) if rl else (None, None)
+    cost_fn, r_ref = known_cost(task, prep.offline, cost_range=cfg.known_cost_range) if rl else (None, None)
     t0 = time.time()
 
     def evaluate_cb(policy, it):   # reporting only: the loop never reads it
@@ -664,6 +689,9 @@ def run_milo(prep: Prepared, cfg: ReproConfig, seed: int, method: str = "milo", 
     if rl:
         out["known_cost"] = {"cost": "-r(s, a, s') / reward_scale, r the task's reward", "reward_scale": r_ref,
                              "reward_quantile": RL_REWARD_QUANTILE}
+        if cfg.known_cost_range == "data":
+            out["known_cost"] |= {"cost": "-r(s, a, s') / reward_scale clipped to range, its [min, max] over "
+                                          "the offline transitions", "range": list(cost_fn.range)}
     return out
 
 
@@ -738,6 +766,9 @@ def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="
     preset = get_preset(preset)
     spec = get_task(task)
     cfg = cfg or config_for(spec.name, preset)
+    if cfg.known_cost_range != "none" and not is_rl(method):
+        raise ValueError(f"known_cost_range={cfg.known_cost_range!r} changes offline RL's known cost; {method!r} has "
+                         f"none (offline RL: {', '.join(RL_METHODS)})")
     t0 = time.time()
     # the ensemble cache (default: scratch) is keyed by data and fit, so variants may share it
     prep = prepare(spec.name, cfg, seed, preset, data_dir, cache_dir=ensemble_cache or scratch, device=device,

@@ -276,34 +276,28 @@ def knr_runs(cfg: KernelConfig, arms=KNR_ARMS, workers: int | None = 1) -> list:
     return per_seed(_knr_seed, cfg, workers, "KNR runs", arms=tuple(arms))
 
 
+def gather(runs: list, values: tuple, arms: tuple, arm_fields: tuple) -> dict:
+    """Per-seed lists from per-seed runs: ``values[k]: [r[k] for r in runs]``, each arm's final score
+    ``arm: [r[arm]["final"] ...]``, and ``field: {arm: [r[arm][field] ...]}`` ('curve' filed as 'curves')."""
+    out = {k: [r[k] for r in runs] for k in values}
+    out |= {arm: [r[arm]["final"] for r in runs] for arm in arms}
+    out |= {("curves" if f == "curve" else f): {arm: [r[arm][f] for r in runs] for arm in arms} for f in arm_fields}
+    return out
+
+
 def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None, workers: int = 1,
                     runs: list | None = None) -> dict:
     """MILO (KNR) with and without the penalty vs BC on the torque-limited pendulum, per seed (in
     ``workers`` processes, or ``runs``: :func:`knr_runs` of both arms, made beforehand); then
     calibration, Err_o and (``sweeps``) the n_e / behaviour sweeps."""
     task = "pendulum"
-    out = {"bc": [], "milo": [], "milo_no_penalty": [], "curves": {"milo": [], "milo_no_penalty": []},
-           "mean_penalty": {"milo": [], "milo_no_penalty": []}, "model_return": {"milo": [], "milo_no_penalty": []},
-           "share_beyond_limit": {"milo": [], "milo_no_penalty": []},
-           "expert": [], "behaviour": []}
-    rcn, share_beyond, beta_theory = [], [], []
     runs = knr_runs(cfg, KNR_ARMS, workers) if runs is None else check_runs(runs, cfg, KNR_ARMS)
-    for seed, r in zip(cfg.seeds, runs):
-        beta_theory.append(r["beta"])
-        rcn.append(r["rcn"])
-        share_beyond.append(r["share_beyond"])
-        out["bc"].append(r["bc"])
-        for key in ("milo", "milo_no_penalty"):
-            out[key].append(r[key]["final"])
-            out["curves"][key].append(r[key]["curve"])
-            out["mean_penalty"][key].append(r[key]["mean_penalty"])
-            out["model_return"][key].append(r[key]["model_return"])
-            out["share_beyond_limit"][key].append(r[key]["share_beyond_limit"])
-        out["expert"].append(r["expert"])
-        out["behaviour"].append(r["behaviour"])
-        if progress:
-            progress(f"KNR seed {seed}: milo {out['milo'][-1]:.0f}, no penalty {out['milo_no_penalty'][-1]:.0f}, "
-                     f"bc {out['bc'][-1]:.0f}")
+    out = gather(runs, ("bc", "expert", "behaviour", "beta", "rcn", "share_beyond"), ("milo", "milo_no_penalty"),
+                 ("curve", "mean_penalty", "model_return", "share_beyond_limit"))
+    rcn, share_beyond, beta_theory = out["rcn"], out["share_beyond"], out["beta"]
+    if progress:
+        for seed, m, m0, b in zip(cfg.seeds, out["milo"], out["milo_no_penalty"], out["bc"]):
+            progress(f"KNR seed {seed}: milo {m:.0f}, no penalty {m0:.0f}, bc {b:.0f}")
     res = {k: mean_std(out[k]) for k in ("bc", "milo", "milo_no_penalty", "expert", "behaviour")}
     res.update({
         "curves": out["curves"], "mean_penalty": out["mean_penalty"],
@@ -445,23 +439,13 @@ def gp_compare(cfg: KernelConfig, runs: list, progress=None) -> dict:
     """The GP comparison's summary (MILO with the GP and with the KNR, BC, the models' errors) from
     :func:`gp_runs` of both arms."""
     check_runs(runs, cfg, GP_ARMS)
-    out = {"bc": [], "milo_gp": [], "milo_knr": [], "curves": {"milo_gp": [], "milo_knr": []}, "expert": [],
-           "behaviour": [], "model_error": {"gp": [], "knr": []}, "model_return": {"milo_gp": [], "milo_knr": []}}
-    kernels = []
-    for seed, r in zip(cfg.seeds, runs):
-        kernels.append(r["lengthscales"])
-        out["model_error"]["gp"].append(r["error_gp"])
-        out["model_error"]["knr"].append(r["error_knr"])
-        out["bc"].append(r["bc"])
-        for key in ("milo_gp", "milo_knr"):
-            out[key].append(r[key]["final"])
-            out["model_return"][key].append(r[key]["model_return"])
-            out["curves"][key].append(r[key]["curve"])
-        out["expert"].append(r["expert"])
-        out["behaviour"].append(r["behaviour"])
-        if progress:
-            progress(f"GP seed {seed}: milo_gp {out['milo_gp'][-1]:.0f}, milo_knr {out['milo_knr'][-1]:.0f}, "
-                     f"bc {out['bc'][-1]:.0f}")
+    out = gather(runs, ("bc", "expert", "behaviour", "lengthscales", "error_gp", "error_knr"), ("milo_gp", "milo_knr"),
+                 ("model_return", "curve"))
+    out["model_error"] = {"gp": out["error_gp"], "knr": out["error_knr"]}
+    kernels = out["lengthscales"]
+    if progress:
+        for seed, g, k, b in zip(cfg.seeds, out["milo_gp"], out["milo_knr"], out["bc"]):
+            progress(f"GP seed {seed}: milo_gp {g:.0f}, milo_knr {k:.0f}, bc {b:.0f}")
     res = {k: mean_std(out[k]) for k in ("bc", "milo_gp", "milo_knr", "expert", "behaviour")}
     res["curves"] = out["curves"]
     res["model_error"] = {k: mean_std(v) for k, v in out["model_error"].items()}

@@ -79,7 +79,7 @@ def map_jobs(fn, jobs, workers: int | None = 1, threads: int = 1, progress: bool
         finally:
             torch.set_num_threads(before)
     out = [None] * len(jobs)
-    pool = _pool(min(workers, len(jobs)))
+    pool = _pool(workers)   # spawned on demand: a call with fewer jobs starts no more processes than it uses
     futures = {pool.submit(_call, threads, fn, *j): i for i, j in enumerate(jobs)}
     try:
         for f in tqdm(as_completed(futures), total=len(jobs), desc=desc, disable=not progress):

@@ -523,6 +523,8 @@ def test_the_known_cost_clipped_to_the_data_is_the_data_s_cost_and_no_lower(fake
     assert out["known_cost"]["range"] == [lo, hi]
     with pytest.raises(ValueError, match="known_cost_range"):
         mx.run("Hopper", "milo", 0, "smoke", data_dir=fake_hopper_data, cfg=cfg)
+    with pytest.raises(ValueError, match="known_cost_range"):           # the loop itself, called directly
+        mx.run_milo(prep, replace(cfg, iterations=2, eval_episodes=1), 0, "milo_no_penalty")
 
 
 def test_offline_rl_summary_pairs_each_penalty_ablation():

@@ -132,6 +132,13 @@ def test_workers_are_kept_and_restarted_when_the_environment_changes(monkeypatch
     first = set(map_jobs(os.getpid, [()] * 4, workers=2))
     assert os.getpid() not in first and len(parallel._POOL) == 1
     assert set(map_jobs(os.getpid, [()] * 4, workers=2)) <= first            # the same processes
+    two = next(iter(parallel._POOL.values()))
+    map_jobs(os.getpid, [()] * 3, workers=4)                                  # other workers: another pool
+    four = next(iter(parallel._POOL.values()))
+    assert four is not two
+    map_jobs(os.getpid, [()] * 2, workers=4)                                  # fewer jobs than workers ...
+    assert next(iter(parallel._POOL.values())) is four                        # ... keep the pool asked for
+    first = set(map_jobs(os.getpid, [()] * 4, workers=2))                     # two workers again
     assert map_jobs(torch.set_num_threads, [(3,), (3,)], workers=2) == [None, None]
     assert map_jobs(torch.get_num_threads, [()] * 4, workers=2, threads=1) == [1] * 4   # set per job
     monkeypatch.setenv("MILO_POOL_TEST", "on")

@@ -343,6 +343,13 @@ def check_loop_method(method: str) -> None:
         raise ValueError(f"method {method!r} does not run the MILO loop; expected one of {LOOP_METHODS}")
 
 
+def check_method_config(method: str, cfg: ReproConfig) -> None:
+    """Refuse a config option that ``method`` would ignore without a word (only offline RL has a known cost)."""
+    if cfg.known_cost_range != "none" and not is_rl(method):
+        raise ValueError(f"known_cost_range={cfg.known_cost_range!r} changes offline RL's known cost; {method!r} has "
+                         f"none (offline RL: {', '.join(RL_METHODS)})")
+
+
 def known_cost(task: str, offline: dict, batch_size: int = 65536, cost_range: str = "none") -> tuple:
     """(c, r_ref): offline RL's known cost c(s, a, s') = -r(s, a, s') / r_ref, r the task's reward
     (the simulator's, in torch: :func:`milo_lite.envs.mujoco.reward_fn`) and r_ref the
@@ -650,6 +657,7 @@ def run_milo(prep: Prepared, cfg: ReproConfig, seed: int, method: str = "milo", 
     """One run of the loop: ``method`` is imitation ('milo', 'milo_no_penalty') or offline RL with
     the known cost ('rl', 'rl_no_penalty'), in the same ensemble, penalty and NPG."""
     check_loop_method(method)
+    check_method_config(method, cfg)
     task = prep.task
     spec = get_task(task)
     pol = new_policy(task, cfg, seed)
@@ -766,9 +774,7 @@ def run(task: str, method: str, seed: int, preset: str | None = None, data_dir="
     preset = get_preset(preset)
     spec = get_task(task)
     cfg = cfg or config_for(spec.name, preset)
-    if cfg.known_cost_range != "none" and not is_rl(method):
-        raise ValueError(f"known_cost_range={cfg.known_cost_range!r} changes offline RL's known cost; {method!r} has "
-                         f"none (offline RL: {', '.join(RL_METHODS)})")
+    check_method_config(method, cfg)   # before the data is read or an ensemble fitted
     t0 = time.time()
     # the ensemble cache (default: scratch) is keyed by data and fit, so variants may share it
     prep = prepare(spec.name, cfg, seed, preset, data_dir, cache_dir=ensemble_cache or scratch, device=device,

@@ -56,6 +56,13 @@ def number_in(value, name: str, lo: float, hi: float = math.inf, lo_open: bool =
     return float(value)
 
 
+def one_of(value, name: str, choices, none_ok: bool = False):
+    """``value`` if it is one of ``choices`` (or None where ``none_ok``), e.g. a mode named by a string."""
+    if not (value is None and none_ok) and value not in choices:
+        raise ValueError(f"{name} must be one of {choices}{' or None' if none_ok else ''}, got {value!r}")
+    return value
+
+
 def same_length(**tensors) -> int:
     lengths = {k: len(v) for k, v in tensors.items()}
     if len(set(lengths.values())) != 1:

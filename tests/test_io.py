@@ -524,3 +524,14 @@ def test_a_policy_file_without_a_normaliser_acts_as_saved(tmp_path):
     assert float(back.obs_clip) == float("inf")
     s = torch.randn(20, 11) * 5
     assert torch.equal(back.mean_action(s), net.mean_action(s))
+
+
+def test_a_mode_outside_its_choices_is_refused_by_name():
+    from milo_lite.checks import one_of
+    from milo_lite.experiments import mujoco as mujoco_experiments
+    assert one_of("data", "known_cost_range", ("none", "data")) == "data"
+    assert one_of(None, "arm", ("a", "b"), none_ok=True) is None
+    with pytest.raises(ValueError, match=r"arm must be one of \('a', 'b'\), got None"):
+        one_of(None, "arm", ("a", "b"))
+    with pytest.raises(ValueError, match=r"state_norm must be one of \('fixed', 'expert'\) or None, got 'far'"):
+        mujoco_experiments.variant_config("Hopper", "smoke", state_norm="far")

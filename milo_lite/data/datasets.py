@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..checks import one_of
 from ..io import FileCheckError, read_json, save_npz_atomic, write_json_atomic
 
 FIELDS = {"offline": ("s", "a", "s_next"), "expert": ("s", "a")}
@@ -88,8 +89,7 @@ def save_dataset(path, arrays: dict, meta: dict) -> Path:
 
 def load_dataset(path, kind: str, obs_dim: int, act_dim: int, check_digest: bool = True) -> dict:
     """Load and validate an ``offline`` (s, a, s_next) or ``expert`` (s, a) dataset."""
-    if kind not in FIELDS:
-        raise ValueError(f"kind must be one of {list(FIELDS)}, got {kind!r}")
+    one_of(kind, "kind", list(FIELDS))
     dims = {"s": obs_dim, "a": act_dim, "s_next": obs_dim}
 
     def validate(data, where):

@@ -23,7 +23,7 @@ import torch
 from .datasets import DatasetError, array_digest, read_arrays, write_arrays  # noqa: F401 (array_digest: part of this module's API)
 from .policies import DataPolicy
 from ..envs.mujoco import get_task, make
-from ..checks import integer
+from ..checks import integer, one_of
 from ..parallel import map_jobs
 from ..io import MAX_ROWS, MAX_SEED, file_lock, read_json
 
@@ -239,8 +239,7 @@ def make_datasets(task: str, preset: str, seed: int = 0, data_dir="data", *, off
     (after validation); anything else is regenerated."""
     from .policies import load_policies
     from ..utils import cpu_info
-    if preset not in OFFLINE_SIZE:
-        raise ValueError(f"preset must be one of {list(OFFLINE_SIZE)}, got {preset!r}")
+    one_of(preset, "preset", list(OFFLINE_SIZE))
     # sizes are checked before anything runs: 0 is not "the default", 1e12 rows is not a dataset
     integer(offline_size, "offline_size", 1, MAX_ROWS, none_ok=True)
     integer(expert_episodes, "expert_episodes", 1, MAX_EXPERT_EPISODES, none_ok=True)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from ..models.coverage import calibration_violations, relative_condition_number, second_moment
+from ..checks import one_of
 from ..io import read_json
 from ..models.gp import (GPModel, Kernel, RFFGP, bayes_beta, effective_dimension, fit_hyperparameters, nystrom_eigenvalues)
 from ..models.knr import KNRModel
@@ -251,8 +252,7 @@ def _knr_seed(cfg: KernelConfig, seed: int, arm: str | None = None) -> dict:
 
     ``arm`` 'milo' (with the data's statistics and BC) or 'milo_no_penalty' runs one half; each half
     draws the same data and fits the same KNR, so the two halves together equal the whole."""
-    if arm not in (None,) + KNR_ARMS:
-        raise ValueError(f"arm must be one of {KNR_ARMS} or None, got {arm!r}")
+    one_of(arm, "arm", KNR_ARMS, none_ok=True)
     d = make_data("pendulum", cfg, seed)
     m = fit_knr(d.env, d.offline, cfg)
     r = {}
@@ -387,8 +387,7 @@ def _gp_seed(cfg: KernelConfig, seed: int, arm: str | None = None) -> dict:
     one-step errors on the expert pool, BC, and MILO with each model.
 
     ``arm`` 'milo_gp' (with the errors and BC) or 'milo_knr' runs one half, on the same data and models."""
-    if arm not in (None,) + GP_ARMS:
-        raise ValueError(f"arm must be one of {GP_ARMS} or None, got {arm!r}")
+    one_of(arm, "arm", GP_ARMS, none_ok=True)
     gcfg = replace(cfg, torque_limit=2.0)
     d = make_data("pendulum_nonknr", gcfg, seed, n_offline=cfg.gp_n_offline)
     gp = fit_gp(d.env, d.offline, gcfg, seed) if in_arm(arm, "milo_gp") else None
@@ -521,8 +520,7 @@ def _rl_seed(cfg: KernelConfig, seed: int, arm: str) -> dict:
     loop): the known cost with or without the penalty, in the exact GP or the misspecified KNR.
     Its final policy's true return, its return inside the model, and the mean penalty of its
     rollouts (of the arm's own model, also where the cost does not charge it)."""
-    if arm not in RL_ARMS:
-        raise ValueError(f"arm must be one of {RL_ARMS}, got {arm!r}")
+    one_of(arm, "arm", RL_ARMS)
     gcfg = replace(cfg, torque_limit=2.0)
     d = make_data("pendulum_nonknr", gcfg, seed, n_offline=cfg.gp_n_offline)
     model = fit_gp(d.env, d.offline, gcfg, seed) if "gp" in arm else fit_knr(d.env, d.offline, gcfg, "union")
@@ -576,8 +574,7 @@ def _penalty_seed(cfg: KernelConfig, seed: int, arm: str) -> dict:
     against its MMD over the last iterations (:func:`loop_penalty_terms`). The KNR arm is the KNR
     chapter's MILO (its data, model and loop: the same run as its comparison's), the GP arms the GP
     chapter's MILO-GP and the same run without b."""
-    if arm not in PENALTY_ARMS:
-        raise ValueError(f"arm must be one of {PENALTY_ARMS}, got {arm!r}")
+    one_of(arm, "arm", PENALTY_ARMS)
     if arm == "knr":
         run_cfg = cfg
         d = make_data("pendulum", cfg, seed)

@@ -20,7 +20,7 @@ import torch
 
 from ..data import mujoco as mujoco_data
 from ..engine.bc import BCConfig, behaviour_cloning
-from ..checks import integer, number_in
+from ..checks import integer, number_in, one_of
 from ..envs.mujoco import action_bounds, get_task, make, reward_fn, termination_fn
 from ..io import (MAX_ROWS, FileCheckError, file_lock, load_state_checked, load_torch, read_json, write_json_atomic)
 from ..engine.milo import Milo, MiloConfig
@@ -238,12 +238,9 @@ def variant_config(task: str, preset: str | None, *, offline: str = "main", n_ex
                    known_cost_range: str | None = None) -> tuple:
     """The preset's config with one experiment's change, and the variant's folder name ('main' if none)."""
     cfg = base = config_for(task, preset)
-    if state_norm is not None and state_norm not in STATE_NORM_RULES:
-        raise ValueError(f"state_norm must be one of {STATE_NORM_RULES}, got {state_norm!r}")
-    if rff_kind is not None and rff_kind not in RFF_KINDS:
-        raise ValueError(f"rff_kind must be one of {RFF_KINDS}, got {rff_kind!r}")
-    if known_cost_range is not None and known_cost_range not in KNOWN_COST_RANGES:
-        raise ValueError(f"known_cost_range must be one of {KNOWN_COST_RANGES}, got {known_cost_range!r}")
+    one_of(state_norm, "state_norm", STATE_NORM_RULES, none_ok=True)
+    one_of(rff_kind, "rff_kind", RFF_KINDS, none_ok=True)
+    one_of(known_cost_range, "known_cost_range", KNOWN_COST_RANGES, none_ok=True)
     if lambda_penalty is not None:
         check_lambda(lambda_penalty)     # before an ensemble fit, not after it
     # every budget is bounded here, before any data is read or any ensemble fitted
@@ -368,8 +365,7 @@ def known_cost(task: str, offline: dict, batch_size: int = 65536, cost_range: st
     if not r_ref > 0:
         raise ValueError(f"{task}: the {RL_REWARD_QUANTILE} quantile of the offline rewards is {r_ref}; the cost "
                          "-r / r_ref needs it > 0")
-    if cost_range not in KNOWN_COST_RANGES:
-        raise ValueError(f"cost_range must be one of {KNOWN_COST_RANGES}, got {cost_range!r}")
+    one_of(cost_range, "cost_range", KNOWN_COST_RANGES)
     bounds = (float(-r.max() / r_ref), float(-r.min() / r_ref)) if cost_range == "data" else None
 
     def cost(s, a, s_next):

@@ -9,6 +9,7 @@ import numpy as np
 import torch
 
 from ..engine.bc import BCConfig, behaviour_cloning
+from ..checks import one_of
 from ..models.coverage import gaussian_l1
 from ..engine.milo import Milo, MiloConfig
 from ..models.ensemble import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble
@@ -162,8 +163,7 @@ def _seed_runs(cfg: PendulumMiloConfig, seed: int, arm: str | None = None, prep:
     ``arm`` 'milo' (with BC and the reference returns) or 'milo_no_penalty' runs one half; both
     prepare the same data and ensemble, so the halves together equal the whole.  ``prep``: this
     seed's :func:`prepare`, made once for both halves (None: made here)."""
-    if arm not in (None,) + ARMS:
-        raise ValueError(f"arm must be one of {ARMS} or None, got {arm!r}")
+    one_of(arm, "arm", ARMS, none_ok=True)
     prep = prepare(cfg, seed) if prep is None else prep
     r = {}
     if in_arm(arm, "milo"):

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from milo_lite.experiments import kernel as ke
+from milo_lite.experiments import kernel as kernel_exp
 from milo_lite import seed_everything
 from milo_lite.presets import PRESETS, get_preset
 from milo_lite.utils import command_line, versions
@@ -27,13 +27,13 @@ from milo_lite.io import ResumableRun
 
 
 def run(preset: str, out: Path, progress: bool = True, threads: int = 2) -> tuple:
-    cfg = ke.config_for_preset(preset)
+    cfg = kernel_exp.config_for_preset(preset)
     seed_everything(0)      # library calls take explicit generators; this pins anything global
     torch.set_num_threads(threads)
     state = ResumableRun(out, preset, asdict(cfg), progress)
-    sections = [("knr", lambda: ke.knr_experiments(cfg, sweeps=False, progress=state.note)),
-                ("knr_sweeps", lambda: ke.knr_sweeps(cfg, progress=state.note)),
-                ("gp", lambda: ke.gp_experiments(cfg, progress=state.note))]
+    sections = [("knr", lambda: kernel_exp.knr_experiments(cfg, sweeps=False, progress=state.note)),
+                ("knr_sweeps", lambda: kernel_exp.knr_sweeps(cfg, progress=state.note)),
+                ("gp", lambda: kernel_exp.gp_experiments(cfg, progress=state.note))]
     for name, fn in sections:
         if state.done(name):
             state.note(f"section {name}: already done, skipped")

@@ -12,18 +12,18 @@ the command, preset, seeds, configuration, CPU, library versions and wall time.
 """
 from __future__ import annotations
 
-from milo_lite.experiments import kernel as ke
+from milo_lite.experiments import kernel as kernel_exp
 from milo_lite.experiments.study import seed_study, seed_study_main
 
 
 def _note(r: dict) -> str:
-    return ", ".join(f"{a} {r[a]['final']:.0f} (share {r[a]['share']:.3f})" for a in ke.PENALTY_ARMS)
+    return ", ".join(f"{a} {r[a]['final']:.0f} (share {r[a]['share']:.3f})" for a in kernel_exp.PENALTY_ARMS)
 
 
 def run(preset: str, out, workers: int | None = None, progress: bool = True) -> tuple:
     """(result, state) of the study over ``preset``'s seeds (:func:`milo_lite.experiments.study.seed_study`)."""
-    return seed_study(preset, ke.config_for_preset(preset), out,
-                      ke.penalty_runs, ke.penalty_summary, "penalty", _note, workers, progress)
+    return seed_study(preset, kernel_exp.config_for_preset(preset), out,
+                      kernel_exp.penalty_runs, kernel_exp.penalty_summary, "penalty", _note, workers, progress)
 
 
 def main(argv=None) -> int:

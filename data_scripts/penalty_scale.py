@@ -23,7 +23,7 @@ from pathlib import Path
 
 
 from milo_lite.engine import mmd
-from milo_lite.experiments import mujoco as mx
+from milo_lite.experiments import mujoco as mujoco_exp
 from milo_lite.engine.bc import BCConfig
 from milo_lite.engine.npg import ValueFunction
 from milo_lite.engine.penalties import penalty_share
@@ -56,13 +56,13 @@ def main(argv=None):
     run = load_result_run(a)
     preset, spec, cfg, variant, folder = run["preset"], run["spec"], run["cfg"], run["variant"], run["folder"]
     prep, policy, res_file, res = run["prep"], run["policy"], run["result_file"], run["result"]
-    lam = mx.penalty_weight(spec.name, cfg)
+    lam = mujoco_exp.penalty_weight(spec.name, cfg)
     value = ValueFunction(spec.obs_dim, cfg.value_hidden)   # never trained here
     loops = {}
     for kind in mmd.RFF_KINDS:   # each kind's features as a run of that kind draws them; no BC warm start
-        mcfg = replace(mx.milo_config(spec.name, replace(cfg, rff_kind=kind), a.seed, a.method == "milo"),
+        mcfg = replace(mujoco_exp.milo_config(spec.name, replace(cfg, rff_kind=kind), a.seed, a.method == "milo"),
                        bc_warm_start=BCConfig(epochs=0), progress=False)
-        loops[kind] = mx.milo_loop(prep, cfg, mcfg, policy, value)
+        loops[kind] = mujoco_exp.milo_loop(prep, cfg, mcfg, policy, value)
     batch = loops[cfg.rff_kind].sample()         # one iteration's rollouts of the final policy
     m = batch.mask.bool()
     terms = {kind: cost_terms(loop, batch, lam, cfg.cost_clip) for kind, loop in loops.items()}

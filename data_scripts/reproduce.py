@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from milo_lite import seed_everything
-from milo_lite.experiments import mujoco as mx
+from milo_lite.experiments import mujoco as mujoco_exp
 from milo_lite.envs.mujoco import get_task
 from milo_lite.presets import PRESETS, get_preset
 from milo_lite.utils import command_line, versions
@@ -43,20 +43,20 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def add_variant_arguments(q) -> None:
     """The options that make a variant (one experiment's change to the preset): one per field of
-    ``mx.Variant``, its help the field's docstring."""
-    docs = mx.field_docs(mx.Variant)
+    ``mujoco_exp.Variant``, its help the field's docstring."""
+    docs = mujoco_exp.field_docs(mujoco_exp.Variant)
     kinds = {"int | None": int, "int": int, "float | None": float, "float": float, "str": str, "str | None": str}
-    for f in fields(mx.Variant):
+    for f in fields(mujoco_exp.Variant):
         flag = f.metadata.get("flag", "--" + f.name.replace("_", "-"))
         if f.name not in docs:
-            raise TypeError(f"mx.Variant.{f.name} has no docstring below it: it would be an option without help")
+            raise TypeError(f"mujoco_exp.Variant.{f.name} has no docstring below it: it would be an option without help")
         if f.type == "bool":
             q.add_argument(flag, dest=f.name, action="store_true", help=docs[f.name])
         elif f.type in kinds:
             q.add_argument(flag, dest=f.name, type=kinds[f.type], default=f.default,
                            choices=f.metadata.get("choices"), help=docs[f.name])
         else:
-            raise TypeError(f"mx.Variant.{f.name} has type {f.type!r}; an option needs one of "
+            raise TypeError(f"mujoco_exp.Variant.{f.name} has type {f.type!r}; an option needs one of "
                             f"{['bool', *kinds]}")
     q.add_argument("--tag", default=None,
                    help="not a variant but a rerun of one (e.g. on regenerated data): results go to "
@@ -66,7 +66,7 @@ def add_variant_arguments(q) -> None:
 def add_result_arguments(p) -> None:
     """The options that name one committed MILO result (for the scripts that diagnose a run)."""
     p.add_argument("--task", required=True)
-    p.add_argument("--method", default="milo", choices=mx.LOOP_METHODS)
+    p.add_argument("--method", default="milo", choices=mujoco_exp.LOOP_METHODS)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--preset", default=None, choices=PRESETS)
     add_variant_arguments(p)
@@ -84,10 +84,10 @@ def load_result_run(a) -> dict:
     cfg, variant = variant_of(a, spec.name, preset)
     folder = result_folder(a, spec.name, preset, variant)
     res_file = folder / f"{a.method}_seed{a.seed}.json"
-    res = mx.read_result(res_file)
-    policy = mx.load_result_policy(res_file, res)
-    prep = mx.prepare(spec.name, cfg, a.seed, preset, a.data_dir,
-                      cache_dir=mx.ensemble_cache_dir(a.results, spec.name, preset))
+    res = mujoco_exp.read_result(res_file)
+    policy = mujoco_exp.load_result_policy(res_file, res)
+    prep = mujoco_exp.prepare(spec.name, cfg, a.seed, preset, a.data_dir,
+                      cache_dir=mujoco_exp.ensemble_cache_dir(a.results, spec.name, preset))
     if prep.fit["key"] != res["ensemble_fit"]["key"]:
         raise ValueError(f"the cached ensemble is not the one of {res_file}")
     return {"preset": preset, "spec": spec, "cfg": cfg, "variant": variant, "folder": folder,
@@ -96,7 +96,7 @@ def load_result_run(a) -> dict:
 
 def variant_of(a, task: str, preset: str) -> tuple:
     """(config, variant folder name) of parsed variant options."""
-    return mx.Variant(**{f.name: getattr(a, f.name) for f in fields(mx.Variant)}).apply(task, preset)
+    return mujoco_exp.Variant(**{f.name: getattr(a, f.name) for f in fields(mujoco_exp.Variant)}).apply(task, preset)
 
 
 def result_folder(a, task: str, preset: str, variant: str) -> Path:
@@ -129,20 +129,20 @@ def cmd_run(a) -> Path:
     scratch = Path(a.results) / spec.name / "scratch" / preset / variant / (a.tag or "")
     check_writable(out.parent), check_writable(scratch)     # now, not after a 15-minute ensemble fit
     t0 = time.time()
-    res = mx.run(spec.name, a.method, a.seed, preset, data_dir=a.data_dir, scratch=scratch, cfg=cfg,
-                 progress=not a.no_progress, ensemble_cache=mx.ensemble_cache_dir(a.results, spec.name, preset))
+    res = mujoco_exp.run(spec.name, a.method, a.seed, preset, data_dir=a.data_dir, scratch=scratch, cfg=cfg,
+                 progress=not a.no_progress, ensemble_cache=mujoco_exp.ensemble_cache_dir(a.results, spec.name, preset))
     policy = res.pop("policy")
     f = res["final"]
     if not all(np.isfinite([f["return_mean"], f["normalized"]])) or \
             not all(torch.isfinite(p).all() for p in policy.parameters()):
         raise SystemExit(f"{spec.name} {a.method} seed {a.seed}: the final policy or its return is not finite "
                          f"(return {f['return_mean']}); nothing written to {out}")
-    if a.method in mx.LOOP_METHODS and len(res["curve"]) != cfg.iterations:
+    if a.method in mujoco_exp.LOOP_METHODS and len(res["curve"]) != cfg.iterations:
         raise SystemExit(f"{spec.name} {a.method} seed {a.seed}: the curve has {len(res['curve'])} rows, expected "
                          f"{cfg.iterations}; nothing written to {out}")
     res |= {"command": command_line(), "versions": versions(), "wall_s": time.time() - t0,
             "threads": a.threads}
-    atomic_torch_save(policy.state_dict(), mx.policy_file(out))
+    atomic_torch_save(policy.state_dict(), mujoco_exp.policy_file(out))
     write_json_atomic(out, res)
     print(f"{spec.name} {a.method} seed {a.seed}: return {f['return_mean']:.0f} ± {f['return_std']:.0f} "
           f"(normalised {f['normalized']:.2f}) -> {out}")
@@ -158,15 +158,15 @@ def cmd_summary(a) -> Path:
         raise SystemExit(f"no result files (<method>_seed<K>.json) in {folder}: check --results, --preset "
                          f"and the variant options")
     results, files = {}, {}
-    for m in mx.METHODS:
+    for m in mujoco_exp.METHODS:
         fs = sorted(folder.glob(f"{m}_seed*.json"))
         if fs:
-            results[m], files[m] = [mx.read_result(f) for f in fs], [f.name for f in fs]
-    stats = mx.summarize(results)
+            results[m], files[m] = [mujoco_exp.read_result(f) for f in fs], [f.name for f in fs]
+    stats = mujoco_exp.summarize(results)
     rows = stats["methods"]
     for m, row in rows.items():
         row["files"] = files[m]
-        paper = mx.paper_score(spec.name, m, variant)
+        paper = mujoco_exp.paper_score(spec.name, m, variant)
         if paper is not None:
             row["paper_normalized"] = paper
     out = write_json_atomic(folder / "summary.json", {"task": spec.name, "preset": preset, "variant": variant,
@@ -185,7 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run")
     r.add_argument("--task", required=True)
-    r.add_argument("--method", required=True, choices=mx.METHODS)
+    r.add_argument("--method", required=True, choices=mujoco_exp.METHODS)
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--threads", type=int, default=2)
     r.add_argument("--no-progress", action="store_true")
@@ -212,9 +212,9 @@ def plan_run(argv) -> dict:
     cfg, variant = variant_of(a, spec.name, preset)
     out = result_folder(a, spec.name, preset, variant) / f"{a.method}_seed{a.seed}.json"
     key = None
-    if a.method in mx.LOOP_METHODS:   # the data's place and mx.prepare's ensemble cache fields
+    if a.method in mujoco_exp.LOOP_METHODS:   # the data's place and mujoco_exp.prepare's ensemble cache fields
         key = (preset, str(Path(a.data_dir).resolve()), str(Path(a.results).resolve()), cfg.n_offline,
-               json.dumps(mx.ensemble_identity(spec.name, cfg, a.seed), sort_keys=True))
+               json.dumps(mujoco_exp.ensemble_identity(spec.name, cfg, a.seed), sort_keys=True))
     return {"result": out, "ensemble_key": key, "task": spec.name, "method": a.method, "seed": a.seed,
             "preset": preset, "variant": variant}
 

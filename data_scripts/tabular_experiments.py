@@ -13,18 +13,18 @@ import time
 
 from milo_lite import seed_everything
 from milo_lite.presets import PRESETS, get_preset
-from milo_lite.tabular import experiments as ex
+from milo_lite.tabular import experiments as tabular_exp
 from milo_lite.utils import command_line, versions
 from milo_lite.io import write_json_atomic
 
 
 def run(preset: str, progress: bool = True) -> dict:
-    cfg = ex.config_for_preset(preset)
+    cfg = tabular_exp.config_for_preset(preset)
     seed_everything(0)  # library calls take explicit per-seed generators; this pins anything global
     t0 = time.time()
-    steps = [("horizon_scaling", ex.horizon_scaling), ("partial_coverage", ex.partial_coverage),
-             ("coverage_sweep", ex.coverage_sweep), ("n_o_sweep", ex.n_o_sweep),
-             ("solver_agreement", ex.solver_agreement), ("calibration", ex.calibration)]
+    steps = [("horizon_scaling", tabular_exp.horizon_scaling), ("partial_coverage", tabular_exp.partial_coverage),
+             ("coverage_sweep", tabular_exp.coverage_sweep), ("n_o_sweep", tabular_exp.n_o_sweep),
+             ("solver_agreement", tabular_exp.solver_agreement), ("calibration", tabular_exp.calibration)]
     out = {"preset": preset, "command": command_line(), "seeds": cfg.seeds}
     try:
         from tqdm.auto import tqdm
@@ -34,7 +34,7 @@ def run(preset: str, progress: bool = True) -> dict:
     for name, fn in bar:
         out[name] = fn(cfg)
     out["wall_time_s"] = time.time() - t0
-    out["config"] = ex.config_dict(cfg)
+    out["config"] = tabular_exp.config_dict(cfg)
     out["versions"] = versions()
     return out
 

@@ -17,12 +17,12 @@ from pathlib import Path
 from milo_lite import seed_everything
 from milo_lite.io import write_json_atomic
 from milo_lite.presets import PRESETS, get_preset
-from milo_lite.tabular import random_mdps as rm
+from milo_lite.tabular import random_mdps as random_mdps
 from milo_lite.utils import command_line, versions
 
 
 def run(preset: str, progress: bool = True, log_path: Path | None = None) -> dict:
-    cfg = rm.config_for_preset(preset)
+    cfg = random_mdps.config_for_preset(preset)
     seed_everything(0)      # every draw has its own generator; this pins anything global
     t0 = time.time()
     log_file = open(log_path, "w", encoding="utf-8") if log_path else None
@@ -32,7 +32,7 @@ def run(preset: str, progress: bool = True, log_path: Path | None = None) -> dic
             log_file.write(json.dumps({**row, "elapsed_s": round(time.time() - t0, 2)}) + "\n")
             log_file.flush()
     try:
-        res = rm.knob_map(cfg, progress=progress, log=log)
+        res = random_mdps.knob_map(cfg, progress=progress, log=log)
     finally:
         if log_file:
             log_file.close()

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from milo_lite import io as mio
+from milo_lite import io as milo_io
 from milo_lite.io import FileCheckError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,20 +30,20 @@ def test_read_json_names_the_file_and_the_problem(tmp_path, content, match):
     p = tmp_path / "thing.json"
     p.write_bytes(content)
     with pytest.raises(FileCheckError, match=match) as e:
-        mio.read_json(p, "result file")
+        milo_io.read_json(p, "result file")
     assert str(p) in str(e.value) and "result file" in str(e.value)
     with pytest.raises(FileNotFoundError, match="missing.json"):
-        mio.read_json(tmp_path / "missing.json")
+        milo_io.read_json(tmp_path / "missing.json")
 
 
 def test_field_checks_types_and_finiteness(tmp_path):
     d = {"n": 3, "x": float("nan"), "s": "high", "b": True}
-    assert mio.field(d, "n", "count", "f.json") == 3
+    assert milo_io.field(d, "n", "count", "f.json") == 3
     for name, kind, match in (("x", "number", "finite number"), ("s", "number", "finite number"),
                               ("b", "count", "integer >= 1"), ("s", dict, "expected dict"),
                               ("zz", str, "'zz' is missing")):
         with pytest.raises(FileCheckError, match=match):
-            mio.field(d, name, kind, "f.json")
+            milo_io.field(d, name, kind, "f.json")
 
 
 class _NotAllowed:
@@ -53,7 +53,7 @@ class _NotAllowed:
 def test_load_torch_refuses_empty_truncated_random_and_pickled_objects(tmp_path):
     good = tmp_path / "good.pt"
     torch.save({"w": torch.ones(3)}, good)
-    assert torch.equal(mio.load_torch(good)["w"], torch.ones(3))
+    assert torch.equal(milo_io.load_torch(good)["w"], torch.ones(3))
     raw = good.read_bytes()
     cases = {"empty.pt": (b"", "empty"), "half.pt": (raw[: len(raw) // 2], "damaged or not a torch file"),
              "object.pt": (None, "not a file of tensors")}
@@ -67,7 +67,7 @@ def test_load_torch_refuses_empty_truncated_random_and_pickled_objects(tmp_path)
         else:
             p.write_bytes(content)
         with pytest.raises(FileCheckError, match=match) as e:
-            mio.load_torch(p, "ensemble", "delete it to fit it again")
+            milo_io.load_torch(p, "ensemble", "delete it to fit it again")
         assert str(p) in str(e.value) and "delete it" in str(e.value)
 
 
@@ -75,19 +75,19 @@ def test_load_state_checked_names_shapes_and_nan(tmp_path):
     from milo_lite.engine.npg import GaussianPolicy
     hopper, walker = GaussianPolicy(11, 3, (8,)), GaussianPolicy(17, 6, (8,))
     with pytest.raises(FileCheckError, match=r"does not fit.*\(8, 17\) \(expected \(8, 11\)\)") as e:
-        mio.load_state_checked(hopper, walker.state_dict(), tmp_path / "w.pt", "final policy")
+        milo_io.load_state_checked(hopper, walker.state_dict(), tmp_path / "w.pt", "final policy")
     assert "w.pt" in str(e.value)
     bad = {k: v.clone() for k, v in hopper.state_dict().items()}
     next(iter(bad.values()))[0] = float("nan")
     with pytest.raises(FileCheckError, match="NaN or infinite"):
-        mio.load_state_checked(hopper, bad, tmp_path / "h.pt")
+        milo_io.load_state_checked(hopper, bad, tmp_path / "h.pt")
 
 
 def test_check_sizes_refuses_negative_and_huge_declared_sizes():
-    assert mio.check_sizes([12, 3, 64], "p.npz") == [12, 3, 64]
+    assert milo_io.check_sizes([12, 3, 64], "p.npz") == [12, 3, 64]
     for sizes in ([12, 3, -5], [12, 3, 10**6, 10**6], [12, 3] + [8] * 40, ["a"]):
         with pytest.raises(FileCheckError, match="p.npz"):
-            mio.check_sizes(sizes, "p.npz")
+            milo_io.check_sizes(sizes, "p.npz")
 
 
 # ---- saves that commit whole, and racing writers -------------------------------------------
@@ -95,14 +95,14 @@ def test_check_sizes_refuses_negative_and_huge_declared_sizes():
 RACE = r'''
 import sys, numpy as np, torch
 sys.path.insert(0, {root!r})
-from milo_lite import io as mio
+from milo_lite import io as milo_io
 kind, path, k = sys.argv[1], sys.argv[2], int(sys.argv[3])
 for i in range(120):
     x = np.full(50_000, k * 1000 + i, dtype=np.float32)
     if kind == "torch":
-        mio.atomic_torch_save({{"x": torch.from_numpy(x)}}, path)
+        milo_io.atomic_torch_save({{"x": torch.from_numpy(x)}}, path)
     else:
-        mio.save_npz_atomic(path, {{"x": x}})
+        milo_io.save_npz_atomic(path, {{"x": x}})
 '''
 
 
@@ -153,10 +153,10 @@ def test_file_lock_serialises_two_processes(tmp_path):
 
 def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
     p = tmp_path / "x.json"
-    mio.write_json_atomic(p, {"a": 1})
+    milo_io.write_json_atomic(p, {"a": 1})
     with pytest.raises(TypeError):
-        mio.write_json_atomic(p, {"a": object()})
-    assert mio.read_json(p) == {"a": 1} and os.listdir(tmp_path) == ["x.json"]
+        milo_io.write_json_atomic(p, {"a": object()})
+    assert milo_io.read_json(p) == {"a": 1} and os.listdir(tmp_path) == ["x.json"]
 
 
 # ---- the MILO checkpoint ---------------------------------------------------------------------
@@ -263,10 +263,10 @@ def test_save_ensemble_writes_the_architecture_before_the_weights(tmp_path, monk
 
 @pytest.mark.parametrize("damage", ["no_fit_json", "no_json", "truncated_pt", "fit_json_other_key"])
 def test_a_damaged_cache_entry_is_refitted_to_the_same_model(fake_hopper_data, tmp_path, damage):
-    from milo_lite.experiments import mujoco as mx
-    cfg = mx.config_for("Hopper", "smoke")
+    from milo_lite.experiments import mujoco as mujoco_exp
+    cfg = mujoco_exp.config_for("Hopper", "smoke")
     cache = tmp_path / "cache"
-    first = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, cache_dir=cache)
+    first = mujoco_exp.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, cache_dir=cache)
     (pt,) = cache.glob("ensemble_*.pt")
     if damage == "no_fit_json":
         pt.with_suffix(".fit.json").unlink()
@@ -278,25 +278,25 @@ def test_a_damaged_cache_entry_is_refitted_to_the_same_model(fake_hopper_data, t
         fit = json.loads(pt.with_suffix(".fit.json").read_text())
         pt.with_suffix(".fit.json").write_text(json.dumps({**fit, "key": {"other": 1}}))
     with pytest.warns(RuntimeWarning, match="refitting the cached ensemble"):
-        again = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, cache_dir=cache)
+        again = mujoco_exp.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, cache_dir=cache)
     s, a = first.offline["s"][:50], first.offline["a"][:50]
     assert torch.equal(first.ensemble.predict(s, a), again.ensemble.predict(s, a))
-    third = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, cache_dir=cache)   # whole again: no warning
+    third = mujoco_exp.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, cache_dir=cache)   # whole again: no warning
     assert third.fit["key"] == first.fit["key"]
 
 
 def test_too_many_expert_trajectories_name_the_pool(fake_hopper_data):
-    from milo_lite.experiments import mujoco as mx
-    cfg, _ = mx.variant_config("Hopper", "smoke", expert_trajectories=50)
+    from milo_lite.experiments import mujoco as mujoco_exp
+    cfg, _ = mujoco_exp.variant_config("Hopper", "smoke", expert_trajectories=50)
     with pytest.raises(ValueError, match="expert_trajectories is 50.*holds 3 episodes"):
-        mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False)
+        mujoco_exp.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False)
 
 
 # ---- MuJoCo datasets ---------------------------------------------------------------------------
 
 @pytest.fixture
 def dataset(tmp_path):
-    from milo_lite.data import mujoco as md
+    from milo_lite.data import mujoco as mujoco_data
     from milo_lite.envs.mujoco import get_task
     spec = get_task("Hopper")
     d = {"s": np.zeros((4, spec.obs_dim), np.float32), "a": np.zeros((4, spec.act_dim), np.float32),
@@ -304,51 +304,51 @@ def dataset(tmp_path):
     d["s"][:, 0] = np.arange(4)
     d["s_next"] = np.roll(d["s"], -1, 0)
     d["s_next"][-1, 0] = 9
-    return md.save(tmp_path / "d", d, {"task": "Hopper"}), d
+    return mujoco_data.save(tmp_path / "d", d, {"task": "Hopper"}), d
 
 
 def test_a_dataset_needs_its_sidecar_and_digests(dataset):
-    from milo_lite.data import mujoco as md
+    from milo_lite.data import mujoco as mujoco_data
     path, _ = dataset
     side = path.with_suffix(".json")
     meta = json.loads(side.read_text())
     side.write_text(json.dumps({k: v for k, v in meta.items() if k != "sha256"}))
-    with pytest.raises(md.DatasetError, match="no sha256 digests"):
-        md.load(path, "Hopper")
-    assert md.load(path, "Hopper", check_digest=False)["s"].shape[0] == 4     # the explicit opt-out
+    with pytest.raises(mujoco_data.DatasetError, match="no sha256 digests"):
+        mujoco_data.load(path, "Hopper")
+    assert mujoco_data.load(path, "Hopper", check_digest=False)["s"].shape[0] == 4     # the explicit opt-out
     side.write_text(json.dumps({**meta, "n_transitions": 10**15}))
-    with pytest.raises(md.DatasetError, match="n_transitions is 1000000000000000, but d.npz has 4 rows"):
-        md.load(path, "Hopper")
+    with pytest.raises(mujoco_data.DatasetError, match="n_transitions is 1000000000000000, but d.npz has 4 rows"):
+        mujoco_data.load(path, "Hopper")
     side.write_bytes(b"\xff\xfe\xfa")
-    with pytest.raises(md.DatasetError, match="d.json.*not UTF-8"):
-        md.load(path, "Hopper")
+    with pytest.raises(mujoco_data.DatasetError, match="d.json.*not UTF-8"):
+        mujoco_data.load(path, "Hopper")
     side.unlink()
-    with pytest.raises(md.DatasetError, match="sidecar d.json is missing"):
-        md.load(path, "Hopper")
+    with pytest.raises(mujoco_data.DatasetError, match="sidecar d.json is missing"):
+        mujoco_data.load(path, "Hopper")
 
 
 def test_actions_outside_the_box_are_refused(dataset, tmp_path):
-    from milo_lite.data import mujoco as md
+    from milo_lite.data import mujoco as mujoco_data
     _, d = dataset
     bad = dict(d, a=d["a"].copy())
     bad["a"][2, 1] = 1e6
-    p = md.save(tmp_path / "bad", bad, {"task": "Hopper"})
-    with pytest.raises(md.DatasetError, match=r"bad.npz: field 'a' leaves the action box \[-1.0, 1.0\].*row 2"):
-        md.load(p, "Hopper")
+    p = mujoco_data.save(tmp_path / "bad", bad, {"task": "Hopper"})
+    with pytest.raises(mujoco_data.DatasetError, match=r"bad.npz: field 'a' leaves the action box \[-1.0, 1.0\].*row 2"):
+        mujoco_data.load(p, "Hopper")
 
 
 def test_make_datasets_refuses_bad_sizes_at_once(fake_hopper_data):
-    from milo_lite.data import mujoco as md
+    from milo_lite.data import mujoco as mujoco_data
     for kw, match in (({"offline_size": 0}, "offline_size"), ({"offline_size": 10**12}, "offline_size"),
                       ({"expert_episodes": 0}, "expert_episodes"), ({"seed": -1}, "seed")):
         with pytest.raises(ValueError, match=match):
-            md.make_datasets("Hopper", "smoke", data_dir=fake_hopper_data, **({"seed": 0} | kw))
+            mujoco_data.make_datasets("Hopper", "smoke", data_dir=fake_hopper_data, **({"seed": 0} | kw))
 
 
 @pytest.mark.parametrize("damage", [b"\xff\xfe", b"[1]", b'{"task": 3'])
 def test_make_datasets_regenerates_over_a_damaged_sidecar(fake_hopper_data, tmp_path, damage):
     import shutil
-    from milo_lite.data import mujoco as md
+    from milo_lite.data import mujoco as mujoco_data
     data = tmp_path / "data"
     shutil.copytree(fake_hopper_data, data)
     files = sorted((data / "Hopper" / "smoke").glob("*.npz"))
@@ -356,31 +356,31 @@ def test_make_datasets_regenerates_over_a_damaged_sidecar(fake_hopper_data, tmp_
     side = data / "Hopper" / "smoke" / "expert_pool.json"
     side.write_bytes(damage)
     with pytest.warns(UserWarning, match="regenerating"):
-        md.make_datasets("Hopper", "smoke", data_dir=data, offline_size=300, expert_episodes=3)
+        mujoco_data.make_datasets("Hopper", "smoke", data_dir=data, offline_size=300, expert_episodes=3)
     assert {f.name: f.read_bytes() for f in files} == before          # made again, byte for byte
-    md.load(data / "Hopper" / "smoke" / "expert_pool", "Hopper")
+    mujoco_data.load(data / "Hopper" / "smoke" / "expert_pool", "Hopper")
 
 
 def test_minari_export_validates_and_the_round_trip_keeps_every_row(dataset, tmp_path, monkeypatch):
     pytest.importorskip("minari")
-    from milo_lite.data import mujoco as md
+    from milo_lite.data import mujoco as mujoco_data
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     _, d = dataset
     nan = dict(d, r=d["r"].copy())
     nan["r"][1] = np.nan
-    with pytest.raises(md.DatasetError, match="field 'r' has NaN"):
-        md.to_minari(nan, "milo/bad-v0", "Hopper")
-    with pytest.raises(md.DatasetError, match=r"expected \(N, \d+\).*Walker2d"):
-        md.to_minari(d, "milo/bad-v0", "Walker2d")
+    with pytest.raises(mujoco_data.DatasetError, match="field 'r' has NaN"):
+        mujoco_data.to_minari(nan, "milo/bad-v0", "Hopper")
+    with pytest.raises(mujoco_data.DatasetError, match=r"expected \(N, \d+\).*Walker2d"):
+        mujoco_data.to_minari(d, "milo/bad-v0", "Walker2d")
     partial = dict(d, terminated=np.zeros(4, bool))      # an episode cut without a mark
-    with pytest.raises(md.DatasetError, match="partial episode"):
-        md.to_minari(partial, "milo/bad-v0", "Hopper")
-    md.to_minari(d, "milo/ok-v0", "Hopper")
-    back = md.from_minari("milo/ok-v0", "Hopper")
-    for f in md.FIELDS:
+    with pytest.raises(mujoco_data.DatasetError, match="partial episode"):
+        mujoco_data.to_minari(partial, "milo/bad-v0", "Hopper")
+    mujoco_data.to_minari(d, "milo/ok-v0", "Hopper")
+    back = mujoco_data.from_minari("milo/ok-v0", "Hopper")
+    for f in mujoco_data.FIELDS:
         np.testing.assert_array_equal(back[f], d[f])
-    with pytest.raises(md.DatasetError, match="spaces have shapes"):
-        md.from_minari("milo/ok-v0", "Walker2d")
+    with pytest.raises(mujoco_data.DatasetError, match="spaces have shapes"):
+        mujoco_data.from_minari("milo/ok-v0", "Walker2d")
 
 
 # ---- policies ----------------------------------------------------------------------------------
@@ -474,7 +474,7 @@ def test_summary_of_an_empty_folder_is_an_error(tmp_path):
 
 
 def test_result_files_are_checked(tmp_path):
-    from milo_lite.experiments import mujoco as mx
+    from milo_lite.experiments import mujoco as mujoco_exp
     committed = ROOT / "results" / "Hopper" / "cpu" / "milo_seed0.json"
     res = json.loads(committed.read_text())
     p = tmp_path / "milo_seed0.json"
@@ -483,21 +483,21 @@ def test_result_files_are_checked(tmp_path):
                           ({"task": "Pong"}, "Pong"), ({"config": []}, "'config' is list")):
         p.write_text(json.dumps({**res, **change}))
         with pytest.raises(FileCheckError, match=match) as e:
-            mx.read_result(p)
+            mujoco_exp.read_result(p)
         assert str(p) in str(e.value)
     # a Walker2d result beside a Hopper policy file
     p.write_text(json.dumps({**res, "task": "Walker2d"}))
-    mx.policy_file(p).write_bytes(mx.policy_file(committed).read_bytes())
+    mujoco_exp.policy_file(p).write_bytes(mujoco_exp.policy_file(committed).read_bytes())
     with pytest.raises(FileCheckError, match=r"milo_seed0.policy.pt does not fit.*expected"):
-        mx.load_result_policy(p)
+        mujoco_exp.load_result_policy(p)
 
 
 def test_every_committed_result_passes_the_checked_reader():
-    from milo_lite.experiments import mujoco as mx
+    from milo_lite.experiments import mujoco as mujoco_exp
     files = [f for f in (ROOT / "results").rglob("*_seed*.json") if "diagnostics" not in f.parts]
     assert len(files) > 100
     for f in files:
-        mx.read_result(f)
+        mujoco_exp.read_result(f)
 
 
 def test_numpy_scalars_in_the_curve_survive_the_checkpoint(tmp_path):

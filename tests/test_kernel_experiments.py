@@ -3,9 +3,9 @@ import json
 
 import pytest
 
-from milo_lite.experiments import kernel as ke
+from milo_lite.experiments import kernel as kernel_exp
 
-TINY = ke.KernelConfig(seeds=[0], iterations=2, eval_every=1, eval_episodes=3, n_o_grid=[250, 500],
+TINY = kernel_exp.KernelConfig(seeds=[0], iterations=2, eval_every=1, eval_episodes=3, n_o_grid=[250, 500],
                        calibration_draws=2, n_e_grid=[50], behaviour_grid=["random"], sweep_seeds=[0],
                        gp_n_offline=200, gp_hyper_points=80, gp_features=100, rollouts_per_iter=10)
 
@@ -13,7 +13,7 @@ TINY = ke.KernelConfig(seeds=[0], iterations=2, eval_every=1, eval_episodes=3, n
 @pytest.fixture
 def script(data_script, monkeypatch):
     ks = data_script("kernel_experiments")
-    monkeypatch.setattr(ks.ke, "config_for_preset", lambda preset: TINY)
+    monkeypatch.setattr(ks.kernel_exp, "config_for_preset", lambda preset: TINY)
     return ks
 
 
@@ -44,18 +44,18 @@ def test_script_writes_the_issue_schema_and_is_deterministic(script, tmp_path):
 def test_script_resumes_after_a_finished_section(script, tmp_path, monkeypatch):
     path = tmp_path / "r.json"
     calls = []
-    real = ke.knr_sweeps
+    real = kernel_exp.knr_sweeps
 
     def fail_after_knr(cfg, progress=None):
         calls.append("sweeps")
         raise KeyboardInterrupt
-    monkeypatch.setattr(script.ke, "knr_sweeps", fail_after_knr)
+    monkeypatch.setattr(script.kernel_exp, "knr_sweeps", fail_after_knr)
     with pytest.raises(KeyboardInterrupt):
         script.main(["--preset", "smoke", "--out", str(path), "--no-progress"])
     partial = json.loads((tmp_path / "r.json.partial.json").read_text())
     assert list(partial["parts"]) == ["knr"]
-    monkeypatch.setattr(script.ke, "knr_sweeps", real)
-    monkeypatch.setattr(script.ke, "knr_experiments", lambda *a, **k: pytest.fail("finished section rerun"))
+    monkeypatch.setattr(script.kernel_exp, "knr_sweeps", real)
+    monkeypatch.setattr(script.kernel_exp, "knr_experiments", lambda *a, **k: pytest.fail("finished section rerun"))
     assert script.main(["--preset", "smoke", "--out", str(path), "--no-progress"]) == 0
     r = json.loads(path.read_text())
     assert r["knr"]["bc"] == partial["parts"]["knr"]["bc"] and "sweeps" in r["knr"]
@@ -67,15 +67,15 @@ def test_read_results_recomputes_every_seed_std_as_the_sample_std(tmp_path):
     sample std from the stored per-seed values, everywhere in the tree, and leaves the rest alone."""
     import json
     import numpy as np
-    from milo_lite.experiments import kernel as ke
+    from milo_lite.experiments import kernel as kernel_exp
     v = [1.0, 2.0, 4.0, 8.0]
     old = {"mean": float(np.mean(v)), "std": float(np.std(v)), "values": v}
     p = tmp_path / "cpu.json"
     p.write_text(json.dumps({"command": "x", "knr": {"milo": old, "sweeps": {"n_e": {"grid": [1, 2], "bc": [old, old]}}},
                              "gp": {"eigenvalues": v}}))
-    r = ke.read_results(p)
+    r = kernel_exp.read_results(p)
     brute = (sum((x - np.mean(v)) ** 2 for x in v) / (len(v) - 1)) ** 0.5
     assert r["knr"]["milo"]["std"] == pytest.approx(brute) and r["knr"]["milo"]["std"] > old["std"]
     assert all(e["std"] == pytest.approx(brute) for e in r["knr"]["sweeps"]["n_e"]["bc"])
     assert r["knr"]["milo"]["mean"] == old["mean"] and r["gp"]["eigenvalues"] == v and r["command"] == "x"
-    assert ke.mean_std([3.0])["std"] == 0.0
+    assert kernel_exp.mean_std([3.0])["std"] == 0.0

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 envs = pytest.importorskip("milo_lite.envs.mujoco", exc_type=ImportError)
-from milo_lite.data import mujoco as md  # noqa: E402
+from milo_lite.data import mujoco as mujoco_data  # noqa: E402
 from milo_lite.data.policies import DataPolicy, SquashedGaussianMLP, load_policies, load_policy  # noqa: E402
 from milo_lite.utils import torch_threads  # noqa: E402
 
@@ -62,22 +62,22 @@ def test_policy_npz_round_trip_and_errors(tmp_path):
 def test_collect_is_deterministic_and_independent_of_batching(mode):
     # a 256-wide net (as the experts): batched matmuls would round rows differently per batch size
     pol = tiny_policy("HalfCheetah", mode, hidden=(256, 256))
-    a = md.collect("HalfCheetah", pol, seed=3, n_transitions=1200, n_envs=16)
-    b = md.collect("HalfCheetah", pol, seed=3, n_transitions=1200, n_envs=1)
-    c = md.collect("HalfCheetah", pol, seed=4, n_transitions=1200, n_envs=16)
-    fa = {f: a[f] for f in md.FIELDS}
-    assert md.array_digest(fa) == md.array_digest({f: b[f] for f in md.FIELDS})
-    assert md.array_digest(fa) != md.array_digest({f: c[f] for f in md.FIELDS})
+    a = mujoco_data.collect("HalfCheetah", pol, seed=3, n_transitions=1200, n_envs=16)
+    b = mujoco_data.collect("HalfCheetah", pol, seed=3, n_transitions=1200, n_envs=1)
+    c = mujoco_data.collect("HalfCheetah", pol, seed=4, n_transitions=1200, n_envs=16)
+    fa = {f: a[f] for f in mujoco_data.FIELDS}
+    assert mujoco_data.array_digest(fa) == mujoco_data.array_digest({f: b[f] for f in mujoco_data.FIELDS})
+    assert mujoco_data.array_digest(fa) != mujoco_data.array_digest({f: c[f] for f in mujoco_data.FIELDS})
     assert len(a["s"]) == 1200 and a["truncated"][-1] and a["truncated"].sum() == 3   # 500 + 500 + cut
 
 
 def test_collect_episodes_replay_in_the_simulator():
     """Each stored episode is what the simulator gives for its reset seed and stored actions."""
     pol = tiny_policy("Walker2d", "sample")
-    d = md.collect("Walker2d", pol, seed=5, n_episodes=4, n_envs=2)
+    d = mujoco_data.collect("Walker2d", pol, seed=5, n_episodes=4, n_envs=2)
     env = envs.make("Walker2d")
-    for k, sl in enumerate(md.episodes(d)):
-        reset_seed, _ = md._episode_seeds(5, k)
+    for k, sl in enumerate(mujoco_data.episodes(d)):
+        reset_seed, _ = mujoco_data._episode_seeds(5, k)
         o, _ = env.reset(seed=reset_seed)
         ret = 0.0
         for i in range(sl.start, sl.stop):
@@ -92,19 +92,19 @@ def test_collect_episodes_replay_in_the_simulator():
 
 def test_collect_rejects_bad_sizes():
     with pytest.raises(ValueError, match="exactly one"):
-        md.collect("Hopper", tiny_policy("Hopper"), 0)
+        mujoco_data.collect("Hopper", tiny_policy("Hopper"), 0)
     with pytest.raises(ValueError, match="n_episodes must be positive"):
-        md.collect("Hopper", tiny_policy("Hopper"), 0, n_episodes=0)
+        mujoco_data.collect("Hopper", tiny_policy("Hopper"), 0, n_episodes=0)
     with pytest.raises(ValueError, match="n_transitions must be positive"):
-        md.collect("Hopper", tiny_policy("Hopper"), 0, n_transitions=0)
+        mujoco_data.collect("Hopper", tiny_policy("Hopper"), 0, n_transitions=0)
     with pytest.raises(ValueError, match="n_envs"):
-        md.collect("Hopper", tiny_policy("Hopper"), 0, n_episodes=1, n_envs=0)
+        mujoco_data.collect("Hopper", tiny_policy("Hopper"), 0, n_episodes=1, n_envs=0)
 
 
 @pytest.fixture
 def saved(tmp_path):
-    d = md.collect("Hopper", tiny_policy("Hopper"), seed=0, n_transitions=500)
-    md.save(tmp_path / "x", d, {"task": "Hopper"})
+    d = mujoco_data.collect("Hopper", tiny_policy("Hopper"), seed=0, n_transitions=500)
+    mujoco_data.save(tmp_path / "x", d, {"task": "Hopper"})
     return tmp_path / "x.npz", d
 
 
@@ -119,8 +119,8 @@ def _rewrite(path, **changes):
 
 def test_load_round_trip(saved):
     path, d = saved
-    back = md.load(path, "Hopper")
-    for f in md.FIELDS:
+    back = mujoco_data.load(path, "Hopper")
+    for f in mujoco_data.FIELDS:
         np.testing.assert_array_equal(back[f], d[f])
     assert back["meta"]["n_transitions"] == 500
 
@@ -135,49 +135,49 @@ def test_load_errors_name_file_and_field(saved):
     cases.append(({"r": None}, r"field 'r' is missing"))
     cases.append(({"terminated": d["terminated"][:-1]}, r"field 'terminated' has shape \(499,\)"))
     order = np.r_[1, 0, 2:500]
-    cases.append(({f: d[f][order] for f in md.FIELDS}, r"s_next\[\d+\] != s\[\d+\]"))
-    cases.append(({f: d[f][:250] for f in md.FIELDS}, "last row does not end an episode|sha256"))
+    cases.append(({f: d[f][order] for f in mujoco_data.FIELDS}, r"s_next\[\d+\] != s\[\d+\]"))
+    cases.append(({f: d[f][:250] for f in mujoco_data.FIELDS}, "last row does not end an episode|sha256"))
     for changes, msg in cases:
         shutil.copy(path, path.with_name("orig.npz"))
         _rewrite(path, **changes)
-        with pytest.raises(md.DatasetError, match=msg) as e:
-            md.load(path, "Hopper")
+        with pytest.raises(mujoco_data.DatasetError, match=msg) as e:
+            mujoco_data.load(path, "Hopper")
         assert str(path) in str(e.value)
         shutil.copy(path.with_name("orig.npz"), path)
     # same shapes and dtypes, one value changed: only the digest sees it
     r = d["r"].copy(); r[3] += 1
     _rewrite(path, r=r)
-    with pytest.raises(md.DatasetError, match="'r' does not match the sha256"):
-        md.load(path, "Hopper")
+    with pytest.raises(mujoco_data.DatasetError, match="'r' does not match the sha256"):
+        mujoco_data.load(path, "Hopper")
     # the wrong task's dimensions
     shutil.copy(path.with_name("orig.npz"), path)
-    with pytest.raises(md.DatasetError, match=r"expected \(N, 18\).*Walker2d"):
-        md.load(path, "Walker2d", check_digest=False)
+    with pytest.raises(mujoco_data.DatasetError, match=r"expected \(N, 18\).*Walker2d"):
+        mujoco_data.load(path, "Walker2d", check_digest=False)
 
 
 def test_load_truncated_and_corrupted_files(saved):
     path, _ = saved
     raw = path.read_bytes()
     path.write_bytes(raw[: len(raw) // 2])
-    with pytest.raises(md.DatasetError, match=str(path)):
-        md.load(path, "Hopper")
+    with pytest.raises(mujoco_data.DatasetError, match=str(path)):
+        mujoco_data.load(path, "Hopper")
     bad = bytearray(raw)
     bad[len(raw) // 3: len(raw) // 3 + 64] = b"\x00" * 64   # inside the first array's bytes
     path.write_bytes(bytes(bad))
-    with pytest.raises(md.DatasetError, match=str(path)):
-        md.load(path, "Hopper")
+    with pytest.raises(mujoco_data.DatasetError, match=str(path)):
+        mujoco_data.load(path, "Hopper")
     with pytest.raises(FileNotFoundError, match="make_datasets"):
-        md.load(path.with_name("missing.npz"), "Hopper")
+        mujoco_data.load(path.with_name("missing.npz"), "Hopper")
 
 
 def test_minari_round_trip_preserves_every_array(saved, tmp_path, monkeypatch):
     pytest.importorskip("minari")
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     path, _ = saved
-    d = md.load(path, "Hopper")
-    md.to_minari(d, "milo/hopper-tiny-v0", "Hopper")
-    back = md.from_minari("milo/hopper-tiny-v0")
-    for f in md.FIELDS:
+    d = mujoco_data.load(path, "Hopper")
+    mujoco_data.to_minari(d, "milo/hopper-tiny-v0", "Hopper")
+    back = mujoco_data.from_minari("milo/hopper-tiny-v0")
+    for f in mujoco_data.FIELDS:
         assert back[f].dtype == d[f].dtype and back[f].shape == d[f].shape, f
         np.testing.assert_array_equal(back[f], d[f])
     assert (tmp_path / "minari").exists()
@@ -202,7 +202,7 @@ def test_scripts_select_and_make_datasets_deterministic(tmp_path):
         files = sorted((data / "Hopper" / "smoke").glob("*.npz"))
         assert [f.stem for f in files] == ["expert_pool", "offline_behaviour_25", "offline_behaviour_50",
                                            "offline_random"]
-        digests.append({f.stem: md.array_digest({k: md.load(f, "Hopper")[k] for k in md.FIELDS}) for f in files})
+        digests.append({f.stem: mujoco_data.array_digest({k: mujoco_data.load(f, "Hopper")[k] for k in mujoco_data.FIELDS}) for f in files})
     assert digests[0] == digests[1]
     # a rerun without --no-reuse keeps the valid files (same size, seed and policy)
     stamp = {f: f.stat().st_mtime_ns for f in (data / "Hopper" / "smoke").glob("*.npz")}
@@ -210,8 +210,8 @@ def test_scripts_select_and_make_datasets_deterministic(tmp_path):
                     "--data-dir", str(data), "--offline-size", "300", "--expert-episodes", "3",
                     "--no-progress"], cwd=ROOT, check=True, capture_output=True)
     assert stamp == {f: f.stat().st_mtime_ns for f in (data / "Hopper" / "smoke").glob("*.npz")}
-    pool = md.load(data / "Hopper" / "smoke" / "expert_pool", "Hopper")
-    assert len(md.episodes(pool)) == 3 and pool["meta"]["policy"] == "expert"
+    pool = mujoco_data.load(data / "Hopper" / "smoke" / "expert_pool", "Hopper")
+    assert len(mujoco_data.episodes(pool)) == 3 and pool["meta"]["policy"] == "expert"
 
 
 # ---- the committed policies -----------------------------------------------------------
@@ -242,7 +242,7 @@ def test_torch_reward_and_termination_on_every_policy_level(task):
     """The vectorised reward/termination equal the simulator's on real data of each policy."""
     for k, name in enumerate(("expert", "behaviour_50", "behaviour_25", "random")):
         pol = load_policy(task, name, ROOT / "data")
-        d = md.collect(task, pol, seed=100 + k, n_transitions=600, n_envs=2)   # 16 would step 16 whole episodes
+        d = mujoco_data.collect(task, pol, seed=100 + k, n_transitions=600, n_envs=2)   # 16 would step 16 whole episodes
         s, a, s2 = (torch.as_tensor(d[f], dtype=torch.float64) for f in ("s", "a", "s_next"))
         r = envs.reward_fn(task)(s, a, s2)
         torch.testing.assert_close(r, torch.as_tensor(d["r"], dtype=torch.float64), rtol=1e-5, atol=2e-3)
@@ -254,7 +254,7 @@ def test_coverage_mmd_matches_the_exact_kernel_mmd():
     g = np.random.default_rng(0)
     off = g.normal(size=(600, 4))
     exp_ = g.normal(size=(400, 4)) + np.array([1.0, 0, 0, 0])
-    est = md.coverage_mmd(exp_, off, torch.Generator().manual_seed(1), n_features=20_000)
+    est = mujoco_data.coverage_mmd(exp_, off, torch.Generator().manual_seed(1), n_features=20_000)
     # the same standardisation and bandwidth, then the exact (biased) MMD with the RBF kernel
     x_o = torch.as_tensor(off); x_e = torch.as_tensor(exp_)
     mu, sd = x_o.mean(0), x_o.std(0)
@@ -266,10 +266,10 @@ def test_coverage_mmd_matches_the_exact_kernel_mmd():
     k = lambda a, b: rbf_kernel(a, b, bw).mean()
     exact = float((k(x_e, x_e) + k(x_o, x_o) - 2 * k(x_e, x_o)).sqrt())
     assert est == pytest.approx(exact, rel=0.05)
-    same = md.coverage_mmd(off[:300], off[300:], torch.Generator().manual_seed(1), n_features=20_000)
+    same = mujoco_data.coverage_mmd(off[:300], off[300:], torch.Generator().manual_seed(1), n_features=20_000)
     assert same < 0.5 * est
     with pytest.raises(ValueError, match="same d"):
-        md.coverage_mmd(exp_, off[:, :3], torch.Generator())
+        mujoco_data.coverage_mmd(exp_, off[:, :3], torch.Generator())
 
 
 def test_make_all_datasets_in_parallel_writes_the_serial_bytes(tmp_path):
@@ -286,20 +286,20 @@ def test_make_all_datasets_in_parallel_writes_the_serial_bytes(tmp_path):
             shutil.copy(ROOT / "data" / t / "policies.json", data / t / "policies.json")
         if name == "serial":
             with torch_threads(1):
-                made = {t: md.make_datasets(t, "smoke", seed=0, data_dir=data, **size) for t in tasks}
+                made = {t: mujoco_data.make_datasets(t, "smoke", seed=0, data_dir=data, **size) for t in tasks}
         else:
-            made = md.make_all_datasets(tasks, "smoke", seed=0, data_dir=data, workers=2, threads=1, **size)
-        assert {t: sorted(f) for t, f in made.items()} == {t: sorted(md.STREAM) for t in tasks}
-        digests.append({(t, f.stem): md.array_digest({k: md.load(f, t)[k] for k in md.FIELDS})
+            made = mujoco_data.make_all_datasets(tasks, "smoke", seed=0, data_dir=data, workers=2, threads=1, **size)
+        assert {t: sorted(f) for t, f in made.items()} == {t: sorted(mujoco_data.STREAM) for t in tasks}
+        digests.append({(t, f.stem): mujoco_data.array_digest({k: mujoco_data.load(f, t)[k] for k in mujoco_data.FIELDS})
                         for t in tasks for f in sorted((data / t / "smoke").glob("*.npz"))})
     assert len(digests[0]) == 4 * len(tasks) and digests[0] == digests[1]
     # one file alone: the same bytes again, reused (not rewritten) where it is already valid
     one = tmp_path / "serial" / tasks[0] / "smoke" / "offline_random.npz"
     stamp = one.stat().st_mtime_ns
-    assert md.make_datasets(tasks[0], "smoke", data_dir=tmp_path / "serial", names=["offline_random"],
+    assert mujoco_data.make_datasets(tasks[0], "smoke", data_dir=tmp_path / "serial", names=["offline_random"],
                             **size) == {"offline_random": one}
     assert one.stat().st_mtime_ns == stamp
     with pytest.raises(ValueError, match="workers must be an integer"):
-        md.make_all_datasets(tasks, "smoke", data_dir=tmp_path / "serial", workers=0)
+        mujoco_data.make_all_datasets(tasks, "smoke", data_dir=tmp_path / "serial", workers=0)
     with pytest.raises(ValueError, match="unknown dataset.*offline_expert"):
-        md.make_datasets(tasks[0], "smoke", data_dir=tmp_path / "serial", names=["offline_expert"])
+        mujoco_data.make_datasets(tasks[0], "smoke", data_dir=tmp_path / "serial", names=["offline_expert"])

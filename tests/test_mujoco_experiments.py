@@ -14,7 +14,7 @@ import torch
 
 pytest.importorskip("milo_lite.envs.mujoco", exc_type=ImportError)
 from milo_lite.envs import mujoco as envs  # noqa: E402
-from milo_lite.experiments import mujoco as mx  # noqa: E402
+from milo_lite.experiments import mujoco as mujoco_exp  # noqa: E402
 from milo_lite.models.ensemble import DynamicsEnsemble  # noqa: E402
 from milo_lite.engine.npg import ValueFunction  # noqa: E402
 from milo_lite.baselines.valuedice import log_mixture_mean_exp  # noqa: E402
@@ -23,11 +23,11 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_evaluate_matches_a_plain_simulator_loop():
-    cfg = mx.config_for("Hopper", "smoke")
-    pol = mx.new_policy("Hopper", cfg, seed=3)
+    cfg = mujoco_exp.config_for("Hopper", "smoke")
+    pol = mujoco_exp.new_policy("Hopper", cfg, seed=3)
     with torch.no_grad():
         pol.net[-1].bias.fill_(0.4)   # a policy that does something
-    got = mx.evaluate("Hopper", pol, 3, seed=11)
+    got = mujoco_exp.evaluate("Hopper", pol, 3, seed=11)
     env = envs.make("Hopper")
     for i in range(3):
         o, _ = env.reset(seed=11 + i)
@@ -60,7 +60,7 @@ def strip_wall(x):
     return x
 
 
-@pytest.mark.parametrize("method", mx.METHODS)
+@pytest.mark.parametrize("method", mujoco_exp.METHODS)
 def test_reproduce_run_is_bit_identical_on_rerun(method, fake_hopper_data, tmp_path):
     res = tmp_path / "results"
     cmd = [sys.executable, "data_scripts/reproduce.py", "run", "--task", "Hopper", "--method", method,
@@ -88,63 +88,63 @@ def test_reproduce_run_is_bit_identical_on_rerun(method, fake_hopper_data, tmp_p
     # the stored final policy is the one that earned the reported returns, and the caller's
     # thread count is left as it was
     n_threads = torch.get_num_threads()
-    assert mx.reevaluate_result(out)["returns"] == f["returns"]
+    assert mujoco_exp.reevaluate_result(out)["returns"] == f["returns"]
     assert torch.get_num_threads() == n_threads
 
 
 def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
-    cfg, v = mx.variant_config("Hopper", "smoke")
-    assert v == "main" and cfg == mx.config_for("Hopper", "smoke")
-    assert mx.variant_config("Hopper", "smoke", offline="behaviour_25")[1] == "main"      # Hopper's main level
-    cfg, v = mx.variant_config("HalfCheetah", "cpu", offline="random")
+    cfg, v = mujoco_exp.variant_config("Hopper", "smoke")
+    assert v == "main" and cfg == mujoco_exp.config_for("Hopper", "smoke")
+    assert mujoco_exp.variant_config("Hopper", "smoke", offline="behaviour_25")[1] == "main"      # Hopper's main level
+    cfg, v = mujoco_exp.variant_config("HalfCheetah", "cpu", offline="random")
     assert v == "offline_random" and cfg.offline == "random"
-    cfg, v = mx.variant_config("Walker2d", "cpu", expert_trajectories=1)
+    cfg, v = mujoco_exp.variant_config("Walker2d", "cpu", expert_trajectories=1)
     assert v == "expert_traj1" and cfg.expert_trajectories == 1
-    assert mx.variant_config("Walker2d", "cpu", n_expert=2000)[1] == "expert_pairs2000"
-    cfg, v = mx.variant_config("Hopper", "cpu", max_kl=0.01)
+    assert mujoco_exp.variant_config("Walker2d", "cpu", n_expert=2000)[1] == "expert_pairs2000"
+    cfg, v = mujoco_exp.variant_config("Hopper", "cpu", max_kl=0.01)
     assert v == "max_kl0.01" and cfg.npg.max_kl == 0.01
-    assert mx.variant_config("Hopper", "cpu", max_kl=mx.config_for("Hopper", "cpu").npg.max_kl)[1] == "main"
-    cfg, v = mx.variant_config("Walker2d", "cpu", ensemble_epochs=40, fill_samples=True)
-    assert v == "ensemble_epochs40_fill_samples" and cfg.fill_samples and not mx.config_for("Walker2d", "cpu").fill_samples
-    assert mx.config_for("Hopper", "paper").fill_samples and mx.variant_config("Hopper", "paper", fill_samples=True)[1] == "main"
-    cfg, v = mx.variant_config("Walker2d", "cpu", ensemble_epochs=40)
+    assert mujoco_exp.variant_config("Hopper", "cpu", max_kl=mujoco_exp.config_for("Hopper", "cpu").npg.max_kl)[1] == "main"
+    cfg, v = mujoco_exp.variant_config("Walker2d", "cpu", ensemble_epochs=40, fill_samples=True)
+    assert v == "ensemble_epochs40_fill_samples" and cfg.fill_samples and not mujoco_exp.config_for("Walker2d", "cpu").fill_samples
+    assert mujoco_exp.config_for("Hopper", "paper").fill_samples and mujoco_exp.variant_config("Hopper", "paper", fill_samples=True)[1] == "main"
+    cfg, v = mujoco_exp.variant_config("Walker2d", "cpu", ensemble_epochs=40)
     assert v == "ensemble_epochs40" and cfg.ensemble_epochs == 40
-    assert mx.variant_config("Walker2d", "cpu", ensemble_epochs=mx.config_for("Walker2d", "cpu").ensemble_epochs)[1] == "main"
+    assert mujoco_exp.variant_config("Walker2d", "cpu", ensemble_epochs=mujoco_exp.config_for("Walker2d", "cpu").ensemble_epochs)[1] == "main"
     with pytest.raises(ValueError, match="ensemble_epochs"):
-        mx.variant_config("Walker2d", "cpu", ensemble_epochs=0)
-    cfg, v = mx.variant_config("Walker2d", "cpu", ensemble_epochs=40, iterations=300, samples_per_iter=40_000)
+        mujoco_exp.variant_config("Walker2d", "cpu", ensemble_epochs=0)
+    cfg, v = mujoco_exp.variant_config("Walker2d", "cpu", ensemble_epochs=40, iterations=300, samples_per_iter=40_000)
     assert v == "ensemble_epochs40_iterations300_samples40000"
     assert (cfg.ensemble_epochs, cfg.iterations, cfg.samples_per_iter) == (40, 300, 40_000)
-    base = mx.config_for("Walker2d", "cpu")
-    assert mx.variant_config("Walker2d", "cpu", iterations=base.iterations,
+    base = mujoco_exp.config_for("Walker2d", "cpu")
+    assert mujoco_exp.variant_config("Walker2d", "cpu", iterations=base.iterations,
                              samples_per_iter=base.samples_per_iter) == (base, "main")
     with pytest.raises(ValueError, match="iterations"):
-        mx.variant_config("Walker2d", "cpu", iterations=0)
+        mujoco_exp.variant_config("Walker2d", "cpu", iterations=0)
     with pytest.raises(ValueError, match="samples_per_iter"):
-        mx.variant_config("Walker2d", "cpu", samples_per_iter=-5)
-    cfg, v = mx.variant_config("Walker2d", "cpu", clip_actions=True, state_norm="expert", rff_kind="uniform")
+        mujoco_exp.variant_config("Walker2d", "cpu", samples_per_iter=-5)
+    cfg, v = mujoco_exp.variant_config("Walker2d", "cpu", clip_actions=True, state_norm="expert", rff_kind="uniform")
     assert v == "clip_actions_state_norm_expert_rff_uniform"
     assert (cfg.clip_actions, cfg.state_norm, cfg.rff_kind) == (True, "expert", "uniform")
-    assert mx.variant_config("Walker2d", "cpu", state_norm="fixed", rff_kind="gaussian") == (base, "main")
+    assert mujoco_exp.variant_config("Walker2d", "cpu", state_norm="fixed", rff_kind="gaussian") == (base, "main")
     with pytest.raises(ValueError, match="state_norm"):
-        mx.variant_config("Walker2d", "cpu", state_norm="huge")
+        mujoco_exp.variant_config("Walker2d", "cpu", state_norm="huge")
     with pytest.raises(ValueError, match="rff_kind"):
-        mx.variant_config("Walker2d", "cpu", rff_kind="laplace")
+        mujoco_exp.variant_config("Walker2d", "cpu", rff_kind="laplace")
     es = torch.tensor([[3.0, 4.0], [0.0, -6.0], [1.0, 1.0]])          # norms 5, 6, 1.41
-    assert mx.state_norm_bound(cfg, es) == 12.0 and mx.state_norm_bound(base, es) == 1e3
-    cfg, v = mx.variant_config("Walker2d", "cpu", lambda_penalty=1e-3)
+    assert mujoco_exp.state_norm_bound(cfg, es) == 12.0 and mujoco_exp.state_norm_bound(base, es) == 1e3
+    cfg, v = mujoco_exp.variant_config("Walker2d", "cpu", lambda_penalty=1e-3)
     assert v == "lambda0.001" and cfg.lambda_penalty == 1e-3
-    assert mx.variant_config("Walker2d", "cpu", lambda_penalty=1e-7) == mx.variant_config("Walker2d", "cpu")
+    assert mujoco_exp.variant_config("Walker2d", "cpu", lambda_penalty=1e-7) == mujoco_exp.variant_config("Walker2d", "cpu")
     with pytest.raises(ValueError, match="lambda_penalty"):
-        mx.variant_config("Hopper", "cpu", lambda_penalty=1.5)
+        mujoco_exp.variant_config("Hopper", "cpu", lambda_penalty=1.5)
     with pytest.raises(ValueError, match="offline"):
-        mx.variant_config("Hopper", "cpu", offline="behaviour_99")
-    assert mx.paper_score("HalfCheetah", "milo", "offline_random") == 0.01
-    assert mx.paper_score("Hopper", "milo", "offline_b50") is None and mx.paper_score("Hopper", "bc_expert") is None
+        mujoco_exp.variant_config("Hopper", "cpu", offline="behaviour_99")
+    assert mujoco_exp.paper_score("HalfCheetah", "milo", "offline_random") == 0.01
+    assert mujoco_exp.paper_score("Hopper", "milo", "offline_b50") is None and mujoco_exp.paper_score("Hopper", "bc_expert") is None
     # Figure 2's reading; Ant's from Table 3's main-data column; none for Humanoid, which the paper's
     # text counts as not solved there
-    assert mx.paper_score("Walker2d", "milo") == 0.72 and mx.paper_score("Humanoid", "milo") is None
-    assert mx.paper_score("Ant", "milo") == mx.PAPER_COVERAGE["Ant"][0] == 1.02
+    assert mujoco_exp.paper_score("Walker2d", "milo") == 0.72 and mujoco_exp.paper_score("Humanoid", "milo") is None
+    assert mujoco_exp.paper_score("Ant", "milo") == mujoco_exp.PAPER_COVERAGE["Ant"][0] == 1.02
     # a variant run lands in its folder and uses the data it names
     res = tmp_path / "results"
     subprocess.run([sys.executable, "data_scripts/reproduce.py", "run", "--task", "Hopper", "--method", "bc_offline_expert",
@@ -199,17 +199,17 @@ def test_late_half_fall_rate_and_paired_difference_by_hand():
     a = [run(0, 0.9, [0.1, 0.2, 0.05, 0.8, 0.9]), run(1, 0.5, [0.3, 0.1, 0.6, 0.1])]
     b = [run(1, 0.2, [0.1, 0.2]), run(2, 0.7, [0.7, 0.7]), run(0, 0.6, [0.2, 0.4])]
     # second halves: [0.05, 0.8, 0.9] and [0.6, 0.1]
-    assert mx.late_half(a[0]) == pytest.approx({"late_half_mean": (0.05 + 0.8 + 0.9) / 3, "fall_rate": 1 / 3})
-    assert mx.late_half(a[1]) == pytest.approx({"late_half_mean": 0.35, "fall_rate": 0.5})
-    d = mx.paired_difference(a, b)
+    assert mujoco_exp.late_half(a[0]) == pytest.approx({"late_half_mean": (0.05 + 0.8 + 0.9) / 3, "fall_rate": 1 / 3})
+    assert mujoco_exp.late_half(a[1]) == pytest.approx({"late_half_mean": 0.35, "fall_rate": 0.5})
+    d = mujoco_exp.paired_difference(a, b)
     assert d["seeds"] == [0, 1] and d["differences"] == pytest.approx([0.3, 0.3])
     assert d["mean"] == pytest.approx(0.3) and d["se"] == pytest.approx(0.0, abs=1e-12)
-    s = mx.summarize({"milo": a, "milo_no_penalty": b})
+    s = mujoco_exp.summarize({"milo": a, "milo_no_penalty": b})
     assert s["methods"]["milo"]["normalized_std"] == pytest.approx(np.std([0.9, 0.5], ddof=1))
     assert s["methods"]["milo"]["fall_rate"] == pytest.approx((1 / 3 + 0.5) / 2)
     assert s["paired"]["milo - milo_no_penalty"]["n"] == 2
-    assert mx.summarize({"milo": a[:1]})["methods"]["milo"]["normalized_std"] is None   # one seed: no spread
-    assert mx.paired_difference(a[:1], b[1:2]) is None
+    assert mujoco_exp.summarize({"milo": a[:1]})["methods"]["milo"]["normalized_std"] is None   # one seed: no spread
+    assert mujoco_exp.paired_difference(a[:1], b[1:2]) is None
 
 
 def test_valuedice_imitates_on_a_static_task():
@@ -239,7 +239,7 @@ def test_a_variant_reuses_the_seeds_ensemble(fake_hopper_data, tmp_path):
             "--preset", "smoke", "--results", str(res), "--data-dir", str(fake_hopper_data), "--no-progress",
             "--threads", "1"]
     subprocess.run(base, cwd=ROOT, check=True, capture_output=True)
-    cache = mx.ensemble_cache_dir(res, "Hopper", "smoke")
+    cache = mujoco_exp.ensemble_cache_dir(res, "Hopper", "smoke")
     before = sorted(p.name for p in cache.glob("ensemble_*"))
     subprocess.run(base + ["--max-kl", "0.02"], cwd=ROOT, check=True, capture_output=True)
     assert sorted(p.name for p in cache.glob("ensemble_*")) == before and len(before) == 4   # .pt, .json, .fit.json, .pt.lock
@@ -272,7 +272,7 @@ def test_authors_rollout_variant_and_penalty_scale(fake_hopper_data, tmp_path):
     d = json.loads((folder / "diagnostics" / "penalty_scale_milo_seed0.json").read_text())
     assert set(d["terms"]) == {"gaussian", "uniform"} and d["run_rff_kind"] == "uniform"
     lam = d["lambda_penalty"]
-    assert lam == mx.PAPER_LAMBDA["Hopper"]
+    assert lam == mujoco_exp.PAPER_LAMBDA["Hopper"]
     for t in d["terms"].values():
         assert -1 <= t["f_clamped_mean"] <= 0 <= t["b_mean"] <= 1
         assert t["lambda_b"] == pytest.approx(lam * t["b_mean"])
@@ -286,24 +286,24 @@ def test_authors_rollout_variant_and_penalty_scale(fake_hopper_data, tmp_path):
 def test_the_run_hands_its_rollout_rules_to_the_loop(fake_hopper_data, monkeypatch):
     """milo_config / milo_loop pass clip_actions, state_norm and rff_kind on; MILO_PRECISION=float32
     on a bf16 machine gives the ensemble another cache key (never a model fitted in the other precision)."""
-    cfg, _ = mx.variant_config("Hopper", "smoke", clip_actions=True, state_norm="expert", rff_kind="uniform")
-    mcfg = mx.milo_config("Hopper", cfg, 0, True)
+    cfg, _ = mujoco_exp.variant_config("Hopper", "smoke", clip_actions=True, state_norm="expert", rff_kind="uniform")
+    mcfg = mujoco_exp.milo_config("Hopper", cfg, 0, True)
     assert mcfg.action_clip == 1.0 and mcfg.rff_kind == "uniform" and mcfg.seed == 10_000
-    assert mx.milo_config("Hopper", mx.config_for("Hopper", "smoke"), 0, True).action_clip is None
-    prep = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False)
+    assert mujoco_exp.milo_config("Hopper", mujoco_exp.config_for("Hopper", "smoke"), 0, True).action_clip is None
+    prep = mujoco_exp.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False)
     prep.ensemble = DynamicsEnsemble(12, 3, 2, hidden=(8,))
-    loop = mx.milo_loop(prep, cfg, mcfg, mx.new_policy("Hopper", cfg, 0), ValueFunction(12, hidden=(8,)))
+    loop = mujoco_exp.milo_loop(prep, cfg, mcfg, mujoco_exp.new_policy("Hopper", cfg, 0), ValueFunction(12, hidden=(8,)))
     assert loop.env.action_clip == 1.0 and loop.rff.kind == "uniform"
     assert loop.env.max_state_norm == pytest.approx(2 * float(prep.expert["s"].norm(dim=-1).max()))
     monkeypatch.delenv("MILO_PRECISION", raising=False)
-    plain = json.loads(mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False).key)["fit"]
+    plain = json.loads(mujoco_exp.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False).key)["fit"]
     monkeypatch.setenv("MILO_PRECISION", "float32")
-    forced = json.loads(mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False).key)["fit"]
+    forced = json.loads(mujoco_exp.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False).key)["fit"]
     assert "resolved_precision" not in plain and forced == {**plain, "resolved_precision": "float32"}
     # bf16 forced on a CPU without AMX is emulated: a key of its own, never a native bf16 model's
     monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False, raising=False)
     monkeypatch.setenv("MILO_PRECISION", "bfloat16")
-    emulated = json.loads(mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False).key)["fit"]
+    emulated = json.loads(mujoco_exp.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data, need_model=False).key)["fit"]
     assert emulated == {**plain, "resolved_precision": "bfloat16_emulated"}
 
 
@@ -311,33 +311,33 @@ def test_a_finished_run_extends_to_more_iterations_as_one_longer_run(fake_hopper
     """Raising only the iteration count resumes the finished run; the result equals a run that
     had the longer budget from the start. Any other change of configuration is refused."""
     from dataclasses import replace
-    cfg = mx.config_for("Hopper", "smoke")
+    cfg = mujoco_exp.config_for("Hopper", "smoke")
     short, long_ = replace(cfg, iterations=3), replace(cfg, iterations=6)
     kw = dict(data_dir=fake_hopper_data, preset="smoke")
-    mx.run("Hopper", "milo", 0, cfg=short, scratch=tmp_path / "a", **kw)
-    extended = mx.run("Hopper", "milo", 0, cfg=long_, scratch=tmp_path / "a", **kw)
-    straight = mx.run("Hopper", "milo", 0, cfg=long_, scratch=tmp_path / "b", **kw)
+    mujoco_exp.run("Hopper", "milo", 0, cfg=short, scratch=tmp_path / "a", **kw)
+    extended = mujoco_exp.run("Hopper", "milo", 0, cfg=long_, scratch=tmp_path / "a", **kw)
+    straight = mujoco_exp.run("Hopper", "milo", 0, cfg=long_, scratch=tmp_path / "b", **kw)
     assert extended["resumed_from_iteration"] == 3 and straight["resumed_from_iteration"] == 0
     for k in ("curve", "final"):
         assert json.dumps(strip_wall(extended[k])) == json.dumps(strip_wall(straight[k]))   # NaN-safe
     assert [r["iteration"] for r in extended["curve"]] == list(range(1, 7))
     with pytest.raises(ValueError, match="more iterations"):
-        mx.run("Hopper", "milo", 0, cfg=short, scratch=tmp_path / "a", **kw)
+        mujoco_exp.run("Hopper", "milo", 0, cfg=short, scratch=tmp_path / "a", **kw)
     with pytest.raises(ValueError, match="another configuration"):
-        mx.run("Hopper", "milo", 0, cfg=replace(long_, bc_epochs=7, lambda_penalty=1.0), scratch=tmp_path / "a", **kw)
+        mujoco_exp.run("Hopper", "milo", 0, cfg=replace(long_, bc_epochs=7, lambda_penalty=1.0), scratch=tmp_path / "a", **kw)
 
 
 def test_resumable_lets_only_the_iteration_count_grow_and_new_fields_keep_their_defaults():
     from dataclasses import asdict
     key = lambda cfg, **kw: json.loads(json.dumps({"data": {"n": 5}, "config": asdict(cfg), **kw}))
-    cfg = mx.config_for("Hopper", "cpu")
+    cfg = mujoco_exp.config_for("Hopper", "cpu")
     old = key(cfg)
-    assert mx.resumable(old, key(cfg)) and mx.resumable(old, key(replace(cfg, iterations=cfg.iterations + 1)))
-    assert not mx.resumable(old, key(replace(cfg, iterations=cfg.iterations - 1)))
-    assert not mx.resumable(old, key(replace(cfg, eval_every=3)))
-    assert not mx.resumable(old, {**key(cfg), "data": {"n": 6}})
+    assert mujoco_exp.resumable(old, key(cfg)) and mujoco_exp.resumable(old, key(replace(cfg, iterations=cfg.iterations + 1)))
+    assert not mujoco_exp.resumable(old, key(replace(cfg, iterations=cfg.iterations - 1)))
+    assert not mujoco_exp.resumable(old, key(replace(cfg, eval_every=3)))
+    assert not mujoco_exp.resumable(old, {**key(cfg), "data": {"n": 6}})
     del old["config"]["initial_start_fraction"]          # a checkpoint written before the field existed
-    assert mx.resumable(old, key(cfg)) and not mx.resumable(old, key(replace(cfg, initial_start_fraction=0.5)))
+    assert mujoco_exp.resumable(old, key(cfg)) and not mujoco_exp.resumable(old, key(replace(cfg, initial_start_fraction=0.5)))
 
 
 def test_model_exploitation_diagnostic_follows_the_simulator_and_each_member(fake_hopper_data, tmp_path):
@@ -348,8 +348,8 @@ def test_model_exploitation_diagnostic_follows_the_simulator_and_each_member(fak
     subprocess.run([sys.executable, "data_scripts/model_exploitation.py", "--resets", "2"] + base, cwd=ROOT, check=True,
                    capture_output=True)
     d = json.loads((res / "Hopper" / "smoke" / "diagnostics" / "milo_seed0.json").read_text())
-    pol = mx.load_result_policy(res / "Hopper" / "smoke" / "milo_seed0.json")
-    act = mx.mean_action_fn(pol, "Hopper")
+    pol = mujoco_exp.load_result_policy(res / "Hopper" / "smoke" / "milo_seed0.json")
+    act = mujoco_exp.mean_action_fn(pol, "Hopper")
     env = envs.make("Hopper")
     for r in d["resets"]:      # the real episode is the simulator's own, from the same reset
         o, _ = env.reset(seed=r["reset_seed"])
@@ -370,17 +370,17 @@ def test_model_exploitation_diagnostic_follows_the_simulator_and_each_member(fak
 def test_reset_starts_draw_from_the_offline_episodes_first_states(fake_hopper_data):
     from milo_lite.data import mujoco as mujoco_data
     from milo_lite.engine.milo import Milo, MiloConfig
-    cfg, v = mx.variant_config("Hopper", "smoke", reset_starts=0.8)
+    cfg, v = mujoco_exp.variant_config("Hopper", "smoke", reset_starts=0.8)
     assert v == "reset_starts0.8" and cfg.initial_start_fraction == 0.8
     with pytest.raises(ValueError, match="reset_starts"):
-        mx.variant_config("Hopper", "smoke", reset_starts=0.9)
-    prep = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data)
+        mujoco_exp.variant_config("Hopper", "smoke", reset_starts=0.9)
+    prep = mujoco_exp.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data)
     off = mujoco_data.load(fake_hopper_data / "Hopper" / "smoke" / "offline_behaviour_25", "Hopper")
     firsts = off["s"][[e.start for e in mujoco_data.episodes(off)]]
     assert np.array_equal(prep.offline["initial_s"].numpy(), firsts)
     assert np.allclose(firsts[:, 0], 0)             # a reset's displacement is zero
     mcfg = MiloConfig(iterations=1, rollouts_per_iter=50, horizon=5, initial_start_fraction=0.8, progress=False)
-    m = Milo(prep.ensemble, prep.offline, prep.expert, mx.new_policy("Hopper", cfg, 0),
+    m = Milo(prep.ensemble, prep.offline, prep.expert, mujoco_exp.new_policy("Hopper", cfg, 0),
              __import__("milo_lite.engine.npg", fromlist=["ValueFunction"]).ValueFunction(12, (8,)), mcfg,
              initial_states=prep.offline["initial_s"])
     s0 = m.start_states(50).numpy()
@@ -388,24 +388,24 @@ def test_reset_starts_draw_from_the_offline_episodes_first_states(fake_hopper_da
     is_expert = (s0[:, None, :] == prep.expert["s"].numpy()[None]).all(-1).any(1)
     assert is_expert[:10].all() and is_first[10:].all()       # 10 expert starts, then 40 resets
     with pytest.raises(ValueError, match="initial_states"):
-        Milo(prep.ensemble, prep.offline, prep.expert, mx.new_policy("Hopper", cfg, 0),
+        Milo(prep.ensemble, prep.offline, prep.expert, mujoco_exp.new_policy("Hopper", cfg, 0),
              __import__("milo_lite.engine.npg", fromlist=["ValueFunction"]).ValueFunction(12, (8,)), mcfg)
 
 
 def test_loop_departure_variants():
-    base = mx.config_for("Hopper", "cpu")
+    base = mujoco_exp.config_for("Hopper", "cpu")
     assert base.npg.line_search and base.npg.cg_damping == 1e-4
-    cfg, v = mx.variant_config("Hopper", "cpu", clip_actions=True, plain_step=True)
+    cfg, v = mujoco_exp.variant_config("Hopper", "cpu", clip_actions=True, plain_step=True)
     assert v == "plain_step_clip_actions" and not cfg.npg.line_search and cfg.npg.max_kl == base.npg.max_kl / 2
-    cfg, v = mx.variant_config("Hopper", "cpu", clip_actions=True, cg_damping=1e-5)
+    cfg, v = mujoco_exp.variant_config("Hopper", "cpu", clip_actions=True, cg_damping=1e-5)
     assert v == "cg_damping1e-05_clip_actions" and cfg.npg.cg_damping == 1e-5 and cfg.npg.line_search
-    assert mx.variant_config("Hopper", "cpu", cg_damping=1e-4) == (base, "main")
+    assert mujoco_exp.variant_config("Hopper", "cpu", cg_damping=1e-4) == (base, "main")
     with pytest.raises(ValueError, match="cg_damping"):
-        mx.variant_config("Hopper", "cpu", cg_damping=-1.0)
+        mujoco_exp.variant_config("Hopper", "cpu", cg_damping=-1.0)
 
 
 def test_every_committed_run_file_sits_in_the_folder_its_command_names():
-    """reproduce.py's options, parsed from each committed result file's command into mx.Variant,
+    """reproduce.py's options, parsed from each committed result file's command into mujoco_exp.Variant,
     name the folder the file is in."""
     import importlib.util
     import shlex
@@ -425,7 +425,7 @@ def test_every_committed_run_file_sits_in_the_folder_its_command_names():
 
 
 def test_a_variant_field_without_help_or_with_an_unknown_type_is_refused(monkeypatch):
-    """reproduce.py builds one option per mx.Variant field; a field it cannot turn into one is named."""
+    """reproduce.py builds one option per mujoco_exp.Variant field; a field it cannot turn into one is named."""
     import argparse
     import importlib.util
     from dataclasses import dataclass
@@ -443,7 +443,7 @@ def test_a_variant_field_without_help_or_with_an_unknown_type_is_refused(monkeyp
         """Hidden widths."""
 
     for cls, match in ((NoHelp, "depth has no docstring"), (OddType, "widths has type 'tuple | None'")):
-        monkeypatch.setattr(reproduce.mx, "Variant", cls)
+        monkeypatch.setattr(reproduce.mujoco_exp, "Variant", cls)
         with pytest.raises(TypeError, match=match):
             reproduce.add_variant_arguments(argparse.ArgumentParser())
 
@@ -454,12 +454,12 @@ def test_offline_rl_charges_the_simulators_reward_and_no_expert_data_reaches_its
     term, every rollout starts at an offline state; and the expert pairs do not change the policy
     (imitation's do, so the comparison can fail)."""
     from milo_lite.engine import milo as milo_mod
-    cfg = replace(mx.config_for("Hopper", "smoke"), state_norm="expert", iterations=2)
-    prep = mx.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data)
+    cfg = replace(mujoco_exp.config_for("Hopper", "smoke"), state_norm="expert", iterations=2)
+    prep = mujoco_exp.prepare("Hopper", cfg, 0, "smoke", fake_hopper_data)
     off = np.load(fake_hopper_data / "Hopper" / "smoke" / f"offline_{prep.offline_level}.npz")
     n = len(prep.offline["s"])
-    cost, r_ref = mx.known_cost("Hopper", prep.offline)
-    assert r_ref > 0 and r_ref == pytest.approx(np.quantile(off["r"][:n], mx.RL_REWARD_QUANTILE), rel=1e-5)
+    cost, r_ref = mujoco_exp.known_cost("Hopper", prep.offline)
+    assert r_ref > 0 and r_ref == pytest.approx(np.quantile(off["r"][:n], mujoco_exp.RL_REWARD_QUANTILE), rel=1e-5)
     c = cost(prep.offline["s"], prep.offline["a"], prep.offline["s_next"])
     np.testing.assert_allclose(c.numpy(), -off["r"][:n] / r_ref, rtol=1e-4, atol=1e-5)
 
@@ -469,19 +469,19 @@ def test_offline_rl_charges_the_simulators_reward_and_no_expert_data_reaches_its
 
     def final_policy(method, expert):
         p = replace(prep, expert=expert, expert_bc={k: expert[k] for k in ("s", "a")})
-        rl = mx.is_rl(method)
-        mcfg = mx.milo_config("Hopper", cfg, 0, True, rl=rl)
-        pol = mx.new_policy("Hopper", cfg, 0)
+        rl = mujoco_exp.is_rl(method)
+        mcfg = mujoco_exp.milo_config("Hopper", cfg, 0, True, rl=rl)
+        pol = mujoco_exp.new_policy("Hopper", cfg, 0)
         val = ValueFunction(12, hidden=(8,), generator=torch.Generator().manual_seed(1))
-        loop = mx.milo_loop(p, cfg, mcfg, pol, val, known_cost_fn=cost if rl else None)
+        loop = mujoco_exp.milo_loop(p, cfg, mcfg, pol, val, known_cost_fn=cost if rl else None)
         loop.run()
         return torch.cat([q.detach().flatten() for q in pol.parameters()]), loop
 
     pol_rl, loop = final_policy("rl", prep.expert)
-    assert loop.cfg.lambda_penalty == mx.RL_LAMBDA == 0.5 and loop.cfg.cost_clip == "none"
+    assert loop.cfg.lambda_penalty == mujoco_exp.RL_LAMBDA == 0.5 and loop.cfg.cost_clip == "none"
     # a variant's lambda (--lambda-penalty) reaches offline RL as it reaches MILO, not the default
     for method in ("rl", "milo"):
-        assert mx.milo_config("Hopper", replace(cfg, lambda_penalty=0.1), 0, True, rl=mx.is_rl(method)).lambda_penalty == 0.1
+        assert mujoco_exp.milo_config("Hopper", replace(cfg, lambda_penalty=0.1), 0, True, rl=mujoco_exp.is_rl(method)).lambda_penalty == 0.1
     assert loop.env.max_state_norm == pytest.approx(2 * float(prep.offline["s"].norm(dim=-1).max()))
     batch, reward, bc_coef = seen[0]
     m = batch.mask.bool()
@@ -501,15 +501,15 @@ def test_the_known_cost_clipped_to_the_data_is_the_data_s_cost_and_no_lower(fake
     """--known-cost-range data: on the offline transitions the cost unchanged, its bounds the min and
     max of c there; a predicted state beyond the data (velocities scaled up) pays no more than the
     data's best; the run records the range; an imitation method refuses the option."""
-    cfg, variant = mx.variant_config("Hopper", "smoke", known_cost_range="data")
+    cfg, variant = mujoco_exp.variant_config("Hopper", "smoke", known_cost_range="data")
     assert variant == "known_cost_range_data" and cfg.known_cost_range == "data"
-    assert mx.variant_config("Hopper", "smoke", known_cost_range="none") == (mx.config_for("Hopper", "smoke"), "main")
+    assert mujoco_exp.variant_config("Hopper", "smoke", known_cost_range="none") == (mujoco_exp.config_for("Hopper", "smoke"), "main")
     with pytest.raises(ValueError, match="known_cost_range"):
-        mx.variant_config("Hopper", "smoke", known_cost_range="wide")
-    prep = mx.prepare("Hopper", replace(cfg, iterations=2), 0, "smoke", fake_hopper_data)
+        mujoco_exp.variant_config("Hopper", "smoke", known_cost_range="wide")
+    prep = mujoco_exp.prepare("Hopper", replace(cfg, iterations=2), 0, "smoke", fake_hopper_data)
     s, a, s2 = prep.offline["s"], prep.offline["a"], prep.offline["s_next"]
-    raw, r_ref = mx.known_cost("Hopper", prep.offline)
-    clipped, r_ref2 = mx.known_cost("Hopper", prep.offline, cost_range="data")
+    raw, r_ref = mujoco_exp.known_cost("Hopper", prep.offline)
+    clipped, r_ref2 = mujoco_exp.known_cost("Hopper", prep.offline, cost_range="data")
     assert r_ref2 == r_ref and raw.range is None
     c = raw(s, a, s2)
     assert clipped.range == pytest.approx((float(c.min()), float(c.max())), rel=1e-5)
@@ -519,12 +519,12 @@ def test_the_known_cost_clipped_to_the_data_is_the_data_s_cost_and_no_lower(fake
     lo, hi = clipped.range
     assert (c_far < lo).any() and (c_far > hi).any()  # so the clip below has work to do
     torch.testing.assert_close(clipped(s, a, far), c_far.clamp(lo, hi))
-    out = mx.run_milo(prep, replace(cfg, iterations=2, eval_episodes=1), 0, "rl")
+    out = mujoco_exp.run_milo(prep, replace(cfg, iterations=2, eval_episodes=1), 0, "rl")
     assert out["known_cost"]["range"] == [lo, hi]
     with pytest.raises(ValueError, match="known_cost_range"):
-        mx.run("Hopper", "milo", 0, "smoke", data_dir=fake_hopper_data, cfg=cfg)
+        mujoco_exp.run("Hopper", "milo", 0, "smoke", data_dir=fake_hopper_data, cfg=cfg)
     with pytest.raises(ValueError, match="known_cost_range"):           # the loop itself, called directly
-        mx.run_milo(prep, replace(cfg, iterations=2, eval_episodes=1), 0, "milo_no_penalty")
+        mujoco_exp.run_milo(prep, replace(cfg, iterations=2, eval_episodes=1), 0, "milo_no_penalty")
 
 
 def test_offline_rl_summary_pairs_each_penalty_ablation():
@@ -533,6 +533,6 @@ def test_offline_rl_summary_pairs_each_penalty_ablation():
                 "final": {"normalized": score, "normalized_random": score, "return_mean": score}}
     res = {"rl": [r("rl", 0, 0.5), r("rl", 1, 0.7)], "rl_no_penalty": [r("rl_no_penalty", 0, 0.2), r("rl_no_penalty", 1, 0.6)],
            "milo": [r("milo", 0, 0.9)]}
-    out = mx.summarize(res)
+    out = mujoco_exp.summarize(res)
     assert set(out["paired"]) == {"rl - rl_no_penalty"}
     assert out["paired"]["rl - rl_no_penalty"]["differences"] == pytest.approx([0.3, 0.1])

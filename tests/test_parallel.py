@@ -6,7 +6,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from milo_lite.experiments import kernel as ke
+from milo_lite.experiments import kernel as kernel_exp
 from milo_lite.experiments import pendulum as pe
 from milo_lite import parallel
 from milo_lite.parallel import check_runs, join_arms, map_jobs, per_seed, shutdown_workers
@@ -14,11 +14,11 @@ from milo_lite.utils import torch_threads
 
 
 def _tiny_kernel_cfg():
-    return replace(ke.config_for_preset("smoke"), seeds=[0, 1], iterations=3, eval_every=3, gp_n_offline=200,
+    return replace(kernel_exp.config_for_preset("smoke"), seeds=[0, 1], iterations=3, eval_every=3, gp_n_offline=200,
                    n_offline=300, rollouts_per_iter=10, eval_episodes=3, gp_hyper_points=50)
 
 
-@pytest.mark.parametrize("fn, arms", [(ke._knr_seed, ke.KNR_ARMS), (ke._gp_seed, ke.GP_ARMS)], ids=["knr", "gp"])
+@pytest.mark.parametrize("fn, arms", [(kernel_exp._knr_seed, kernel_exp.KNR_ARMS), (kernel_exp._gp_seed, kernel_exp.GP_ARMS)], ids=["knr", "gp"])
 def test_workers_equal_a_one_thread_serial_loop(fn, arms):
     """Whole seeds in a loop, against one job per seed and arm in two workers (what the chapters run)."""
     cfg = _tiny_kernel_cfg()
@@ -53,11 +53,11 @@ def test_joined_runs_are_checked():
     with pytest.raises(ValueError, match="one length"):
         join_arms(a, b[:1])
     with pytest.raises(ValueError, match="lack the arms.*milo_no_penalty"):
-        check_runs(a, cfg, ke.KNR_ARMS)
+        check_runs(a, cfg, kernel_exp.KNR_ARMS)
     with pytest.raises(ValueError, match="2 seeds"):
-        check_runs(join_arms(a, b)[:1], cfg, ke.KNR_ARMS)
+        check_runs(join_arms(a, b)[:1], cfg, kernel_exp.KNR_ARMS)
     with pytest.raises(ValueError, match="lack the arms"):
-        ke.knr_experiments(cfg, sweeps=False, runs=a)
+        kernel_exp.knr_experiments(cfg, sweeps=False, runs=a)
 
 
 def _same_key(cfg, seed, arm):
@@ -118,7 +118,7 @@ def pe_list(v):
 
 def test_map_jobs_checks_workers_and_keeps_threads():
     with pytest.raises(ValueError, match="workers"):
-        map_jobs(ke._knr_seed, [], workers=0)
+        map_jobs(kernel_exp._knr_seed, [], workers=0)
     before = torch.get_num_threads()
     assert map_jobs(divmod, [(7, 2), (9, 4)], workers=1, threads=1) == [(3, 1), (2, 1)]
     assert torch.get_num_threads() == before

@@ -7,10 +7,10 @@ import torch
 
 from milo_lite.engine import mmd
 from milo_lite.engine.penalties import loop_penalty_terms, penalty_share
-from milo_lite.experiments import kernel as ke
+from milo_lite.experiments import kernel as kernel_exp
 from milo_lite.utils import torch_threads
 
-TINY = ke.KernelConfig(seeds=[0], iterations=2, eval_every=1, eval_episodes=3, gp_n_offline=150,
+TINY = kernel_exp.KernelConfig(seeds=[0], iterations=2, eval_every=1, eval_episodes=3, gp_n_offline=150,
                        gp_hyper_points=60, rollouts_per_iter=8)
 
 
@@ -38,7 +38,7 @@ def test_the_share_by_hand():
     with pytest.raises(ValueError, match="empty"):
         loop_penalty_terms([], 0.5)
     with pytest.raises(ValueError, match="arm"):
-        ke._penalty_seed(TINY, 0, "milo")
+        kernel_exp._penalty_seed(TINY, 0, "milo")
 
 
 def _run_script(sc, out) -> dict:
@@ -54,16 +54,16 @@ def test_the_script_keeps_the_kernel_chapters_runs_and_their_penalty(data_script
     """The KNR arm is the KNR chapter's MILO run and the GP arm the GP chapter's, to the last bit;
     without b the GP run differs; the file holds what a result file must."""
     sc = data_script("penalty_in_practice")
-    monkeypatch.setattr(sc.ke, "config_for_preset", lambda preset: TINY)
+    monkeypatch.setattr(sc.kernel_exp, "config_for_preset", lambda preset: TINY)
     out = tmp_path / "p.json"
     r = _run_script(sc, out)
     p = r["penalty"]
     with torch_threads(1):   # as the script's jobs
-        knr = ke._knr_seed(TINY, 0, "milo")["milo"]["final"]
-        gp = ke._gp_seed(TINY, 0, "milo_gp")["milo_gp"]["final"]
+        knr = kernel_exp._knr_seed(TINY, 0, "milo")["milo"]["final"]
+        gp = kernel_exp._gp_seed(TINY, 0, "milo_gp")["milo_gp"]["final"]
     assert p["knr"]["values"] == [knr] and p["gp"]["values"] == [gp]
     assert p["gp_no_penalty"]["values"] != p["gp"]["values"]
-    for arm in ke.PENALTY_ARMS:
+    for arm in kernel_exp.PENALTY_ARMS:
         assert 0 < p[arm]["share"]["mean"] < 1 and p[arm]["lambda"] == TINY.lambda_penalty
     assert not (tmp_path / "p.json.partial.json").exists()
 
@@ -72,19 +72,19 @@ def test_the_tabular_share_splits_milos_optimal_objective():
     """E_d[b] / (E_d[b] + IPM) at the LP optimum: times the objective (eq. (1), by milo_objective) it
     gives back E_d[b] computed from the occupancy; the LP without b has a larger IPM term."""
     import numpy as np
-    from milo_lite.tabular import experiments as ex
+    from milo_lite.tabular import experiments as tabular_exp
     from milo_lite.tabular.mdp import occupancy
     from milo_lite.tabular.milo import milo_objective
-    cfg = ex.config_for_preset("smoke")
-    shares = ex.penalty_shares(cfg, seeds=[0, 1])
+    cfg = tabular_exp.config_for_preset("smoke")
+    shares = tabular_exp.penalty_shares(cfg, seeds=[0, 1])
     for seed, share in zip([0, 1], shares):
-        pb = ex.make_problem(seed, n_good=cfg.pc_n_good, H=cfg.pc_H, n_e=cfg.pc_n_e, n_o=cfg.pc_n_o, lam=cfg.lam,
+        pb = tabular_exp.make_problem(seed, n_good=cfg.pc_n_good, H=cfg.pc_H, n_e=cfg.pc_n_e, n_o=cfg.pc_n_o, lam=cfg.lam,
                              delta=cfg.delta, detour=True, p_expert=cfg.pc_p_expert, sigma_form=cfg.sigma_form)
-        pi = ex.fit_policy(pb, "milo")
+        pi = tabular_exp.fit_policy(pb, "milo")
         obj = milo_objective(pb.model_mdp, pi, pb.b, pb.d_e)
         e_b = float((occupancy(pb.model_mdp, pi).mean(axis=0) * pb.b).sum())
         assert 0 < share < 1 and share * obj == pytest.approx(e_b, rel=1e-9)
-        free = ex.fit_policy(pb, "milo_no_penalty")
+        free = tabular_exp.fit_policy(pb, "milo_no_penalty")
         ipm_free = milo_objective(pb.model_mdp, free, np.zeros_like(pb.b), pb.d_e)
         assert ipm_free <= obj - e_b + 1e-9      # without b the LP matches d_e at least as closely
 

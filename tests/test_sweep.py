@@ -123,7 +123,7 @@ def test_a_bad_sweep_file_is_refused_with_its_field(tmp_path):
 
 def test_cells_share_an_ensemble_key_exactly_when_prepare_shares_the_fit(fake_hopper_data):
     import importlib.util
-    from milo_lite.experiments import mujoco as mx
+    from milo_lite.experiments import mujoco as mujoco_exp
     spec = importlib.util.spec_from_file_location("reproduce", ROOT / "data_scripts" / "reproduce.py")
     reproduce = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(reproduce)
@@ -135,10 +135,10 @@ def test_cells_share_an_ensemble_key_exactly_when_prepare_shares_the_fit(fake_ho
     assert key("--method", "milo") != key("--method", "milo", "--ensemble-epochs", "7")
     assert key("--method", "milo") != key("--method", "milo", seed=2)
     assert key("--method", "bc_expert") is None
-    # the sweep's key holds the fields of mx.prepare's cache key, less the data's size and digests
+    # the sweep's key holds the fields of mujoco_exp.prepare's cache key, less the data's size and digests
     for extra in ([], ["--ensemble-epochs", "7"]):
-        cfg, _ = mx.variant_config("Hopper", "smoke", **({"ensemble_epochs": 7} if extra else {}))
-        fields = json.loads(mx.prepare("Hopper", cfg, 1, "smoke", fake_hopper_data, need_model=False).key)
+        cfg, _ = mujoco_exp.variant_config("Hopper", "smoke", **({"ensemble_epochs": 7} if extra else {}))
+        fields = json.loads(mujoco_exp.prepare("Hopper", cfg, 1, "smoke", fake_hopper_data, need_model=False).key)
         planned = json.loads(key("--method", "milo", *extra)[-1])
         fields["fit"].pop("master_weights", None), planned["fit"].pop("master_weights", None)
         assert {k: v for k, v in fields.items() if k not in ("n", "data_sha256")} == planned

@@ -45,7 +45,7 @@ def test_claimed_results_hold(smoke):
 
 
 def test_same_seed_same_result(smoke):
-    from milo_lite.tabular import experiments as ex
-    again = ex.partial_coverage(ex.config_for_preset("smoke"))
-    for m in ex.METHODS:
+    from milo_lite.tabular import experiments as tabular_exp
+    again = tabular_exp.partial_coverage(tabular_exp.config_for_preset("smoke"))
+    for m in tabular_exp.METHODS:
         assert again[m]["mean"] == smoke["partial_coverage"][m]["mean"]

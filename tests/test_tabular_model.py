@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from milo_lite.tabular import EmpiricalModel, l1_model_error, penalty, transition_counts
-from milo_lite.tabular import experiments as ex
+from milo_lite.tabular import experiments as tabular_exp
 
 
 def test_counts_and_p_hat_by_hand():
@@ -37,8 +37,8 @@ def test_l1_error_includes_missing_mass():
 
 def test_hoeffding_sigma_is_calibrated_and_papers_is_not():
     """Assumption 2 with delta = 0.1: violated in at most ~delta of draws by the corrected sigma."""
-    cfg = ex.TabularConfig(seeds=list(range(30)))
-    cal = ex.calibration(cfg, n_os=(2_000, 200_000))
+    cfg = tabular_exp.TabularConfig(seeds=list(range(30)))
+    cal = tabular_exp.calibration(cfg, n_os=(2_000, 200_000))
     assert max(cal["hoeffding"]["any_violation_rate"]) <= cfg.delta
     assert min(cal["paper"]["any_violation_rate"]) > 0.5
 

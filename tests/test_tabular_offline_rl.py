@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from milo_lite.tabular import offline_rl as orl
-from milo_lite.tabular import random_mdps as rm
+from milo_lite.tabular import random_mdps as random_mdps
 from milo_lite.tabular.model import EmpiricalModel, penalty
 
 
@@ -35,12 +35,12 @@ def test_plan_is_the_best_deterministic_policy_for_any_cost_and_a_leaking_kernel
     cost = rng.uniform(0, 5, size=(S, A))          # beyond [0, 1], as c + b is
     d0 = rng.dirichlet(np.ones(S))
     best = min(value(P, cost, d0, pi) for pi in all_deterministic(H, S, A))
-    assert value(P, cost, d0, rm.plan(P, cost, H)) == pytest.approx(best, abs=1e-12)
+    assert value(P, cost, d0, random_mdps.plan(P, cost, H)) == pytest.approx(best, abs=1e-12)
 
 
 def test_offline_rl_policy_plans_with_c_plus_b_and_charges_halt_its_worst():
     rng = np.random.default_rng(1)
-    w = rm.random_world(rng, n_good=2, n_bad=1, A=2, H=3)
+    w = random_mdps.random_world(rng, n_good=2, n_bad=1, A=2, H=3)
     mdp = w.mdp
     counts = np.zeros((mdp.S, mdp.A, mdp.S))
     counts[0, 0] = [5, 3, 1]          # some pairs tried, the rest untried
@@ -50,7 +50,7 @@ def test_offline_rl_policy_plans_with_c_plus_b_and_charges_halt_its_worst():
     b = penalty(sigma, mdp.H)
     d0 = mdp.d0
     for scale in (0.0, 1.0):
-        pi = orl.offline_rl_policy(mdp, model, sigma, rm.Variant("leave", scale))
+        pi = orl.offline_rl_policy(mdp, model, sigma, random_mdps.Variant("leave", scale))
         best = min(value(model.P_hat, mdp.cost + scale * b, d0, p) for p in all_deterministic(mdp.H, mdp.S, mdp.A))
         assert value(model.P_hat, mdp.cost + scale * b, d0, pi) == pytest.approx(best, abs=1e-12)
         # halt: the missing mass moves to a state that costs 1 + scale * 2H at every later step
@@ -58,7 +58,7 @@ def test_offline_rl_policy_plans_with_c_plus_b_and_charges_halt_its_worst():
         Ph[:mdp.S, :, :mdp.S], Ph[:mdp.S, :, mdp.S], Ph[mdp.S, :, mdp.S] = model.P_hat, model.missing_mass, 1.0
         ch = np.vstack([mdp.cost + scale * b, np.full((1, mdp.A), 1 + scale * 2 * mdp.H)])
         d0h = np.append(d0, 0.0)
-        pih = orl.offline_rl_policy(mdp, model, sigma, rm.Variant("halt", scale))
+        pih = orl.offline_rl_policy(mdp, model, sigma, random_mdps.Variant("halt", scale))
         full = np.concatenate([pih, np.full((mdp.H, 1, mdp.A), 1.0 / mdp.A)], axis=1)
         best = min(value(Ph, ch, d0h, p) for p in all_deterministic(mdp.H, mdp.S + 1, mdp.A))
         assert value(Ph, ch, d0h, full) == pytest.approx(best, abs=1e-12)
@@ -74,7 +74,7 @@ def test_the_bound_is_the_theorems_formula():
 
 
 def test_a_cell_summarises_its_per_mdp_numbers():
-    cfg = rm.MapConfig(n_mdps=3, n_good=5, n_bad=2, A=3, H=6, n_o=3000, n_e=20)
+    cfg = random_mdps.MapConfig(n_mdps=3, n_good=5, n_bad=2, A=3, H=6, n_o=3000, n_e=20)
     c = orl.cell(cfg)
     runs = [orl.one_mdp(cfg, s) for s in range(3)]
     for v in orl.RL_VARIANTS:
@@ -93,7 +93,7 @@ def test_the_coverage_experiments_expert_data_and_scores():
     better than pi* for the true one; covering puts w on the covered policy's occupancy and nothing
     on the other policy's own pairs; coverage_mdp's scores are V^pi - V^{pi*} of its policies."""
     rng = np.random.default_rng(3)
-    w = rm.random_world(rng, n_good=2, n_bad=1, A=2, H=2)
+    w = random_mdps.random_world(rng, n_good=2, n_bad=1, A=2, H=2)
     mdp = w.mdp
     noisy_rng = np.random.default_rng(8)
     pi_e = orl.suboptimal_expert(mdp, noisy_rng, 0.5)
@@ -104,8 +104,8 @@ def test_the_coverage_experiments_expert_data_and_scores():
     with pytest.raises(ValueError, match="noise"):
         orl.suboptimal_expert(mdp, rng, 0.0)
 
-    cfg = rm.MapConfig(n_mdps=2, n_o=5_000)
-    big = rm.random_world(np.random.default_rng(1), **{k: getattr(cfg, k) for k in rm.WORLD_KNOBS})
+    cfg = random_mdps.MapConfig(n_mdps=2, n_o=5_000)
+    big = random_mdps.random_world(np.random.default_rng(1), **{k: getattr(cfg, k) for k in random_mdps.WORLD_KNOBS})
     other = orl.suboptimal_expert(big.mdp, np.random.default_rng(2), 0.5)
     from milo_lite.tabular.mdp import average_occupancy, concentrability
     d_c, d_a = average_occupancy(big.mdp, big.expert), average_occupancy(big.mdp, other)

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from milo_lite.tabular import random_mdps as rm
+from milo_lite.tabular import random_mdps as random_mdps
 from milo_lite.tabular.mdp import TabularMDP, evaluate, occupancy
 from milo_lite.tabular.milo import milo_objective
 from milo_lite.tabular.model import EmpiricalModel
@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_the_family_has_the_structure_its_knobs_name():
     rng = np.random.default_rng(0)
-    w = rm.random_world(rng, n_good=6, n_bad=2, A=3, H=5, stickiness=1.0, risk=0.9)
+    w = random_mdps.random_world(rng, n_good=6, n_bad=2, A=3, H=5, stickiness=1.0, risk=0.9)
     P, G, B = w.mdp.P, np.arange(6), np.arange(6, 8)
     assert np.allclose(P.sum(-1), 1.0)
     assert np.allclose(P[B][:, :, G], 0.0)                          # stickiness 1: the bad states absorb
@@ -29,15 +29,15 @@ def test_the_family_has_the_structure_its_knobs_name():
     safe[G, w.risky] = False
     assert np.allclose(P[:6][safe][:, B], 0.0)                      # no other action reaches B
     assert np.all(w.mdp.cost[B] == 1) and np.all(w.mdp.cost[G, w.risky] == 1)
-    w0 = rm.random_world(np.random.default_rng(0), n_good=6, n_bad=2, A=3, H=5, stickiness=0.0, risk=0.0)
+    w0 = random_mdps.random_world(np.random.default_rng(0), n_good=6, n_bad=2, A=3, H=5, stickiness=0.0, risk=0.0)
     assert np.allclose(w0.mdp.P[:6][:, :, B], 0.0) and np.allclose(w0.mdp.P[B][:, :, B], 0.0)
     with pytest.raises(ValueError, match="stickiness must lie in"):
-        rm.random_world(rng, stickiness=1.5)
+        random_mdps.random_world(rng, stickiness=1.5)
 
 
 def test_the_expert_is_optimal_among_all_deterministic_policies():
     """Backward induction against brute force over every non-stationary deterministic policy."""
-    w = rm.random_world(np.random.default_rng(3), n_good=2, n_bad=1, A=2, H=3)
+    w = random_mdps.random_world(np.random.default_rng(3), n_good=2, n_bad=1, A=2, H=3)
     S, A, H = w.mdp.S, w.mdp.A, w.mdp.H
     best = min(evaluate(w.mdp, np.eye(A)[np.array(acts).reshape(H, S)])
                for acts in itertools.product(range(A), repeat=H * S))
@@ -46,8 +46,8 @@ def test_the_expert_is_optimal_among_all_deterministic_policies():
 
 def test_offline_distribution_mixes_the_expert_with_a_share_of_the_rest():
     rng = np.random.default_rng(1)
-    w = rm.random_world(rng)
-    rho = rm.offline_distribution(w, rng, expert_weight=0.3, other_share=0.25)
+    w = random_mdps.random_world(rng)
+    rho = random_mdps.offline_distribution(w, rng, expert_weight=0.3, other_share=0.25)
     d_e = occupancy(w.mdp, w.expert).mean(0)
     assert rho.sum() == pytest.approx(1.0) and np.all(rho >= 0.3 * d_e - 1e-15)
     others = d_e <= 1e-12
@@ -75,8 +75,8 @@ def test_an_untried_action_is_an_exit_when_the_mass_leaves_and_the_worst_place_u
     d_e = np.array([[0.5, 0.0], [0.0, 0.5]])
     sigma = np.array([[0.0, 2.0], [0.0, 0.0]])          # only the untried pair is uncertain
     v = 0.01
-    pi_leave, lost_leave = rm.milo_policy(mdp, model, sigma, d_e, rm.Variant("leave", v))
-    pi_halt, lost_halt = rm.milo_policy(mdp, model, sigma, d_e, rm.Variant("halt", v))
+    pi_leave, lost_leave = random_mdps.milo_policy(mdp, model, sigma, d_e, random_mdps.Variant("leave", v))
+    pi_halt, lost_halt = random_mdps.milo_policy(mdp, model, sigma, d_e, random_mdps.Variant("halt", v))
     # leave: exit with the mass beyond d_e(0, 0) at once (share x costs 0.5 - 0.88 x for x <= 0.5)
     assert lost_leave == pytest.approx(0.5, abs=0.01) and pi_leave[0, 0, 1] == pytest.approx(0.5, abs=0.01)
     assert milo_objective(model.as_mdp(mdp), pi_leave, v * H * sigma, d_e) == pytest.approx(0.06, abs=0.005)
@@ -97,10 +97,10 @@ def test_an_untried_action_is_an_exit_when_the_mass_leaves_and_the_worst_place_u
 
 
 def test_a_cell_summarises_its_per_mdp_numbers():
-    cfg = rm.MapConfig(n_mdps=3, n_good=5, n_bad=2, A=3, H=5, n_e=10, n_o=500)
-    c = rm.cell(cfg, stickiness=0.5)
+    cfg = random_mdps.MapConfig(n_mdps=3, n_good=5, n_bad=2, A=3, H=5, n_e=10, n_o=500)
+    c = random_mdps.cell(cfg, stickiness=0.5)
     bc = np.array(c["bc"]["per_mdp"])
-    again = [rm.one_mdp(rm.MapConfig(**{**cfg.__dict__, "stickiness": 0.5}), s) for s in range(3)]
+    again = [random_mdps.one_mdp(random_mdps.MapConfig(**{**cfg.__dict__, "stickiness": 0.5}), s) for s in range(3)]
     assert bc.tolist() == [r["bc"] for r in again]                  # same seeds, same numbers
     for name, v in c["variants"].items():
         d = np.array(v["per_mdp"]) - bc
@@ -124,5 +124,5 @@ def test_the_script_writes_its_command_and_what_the_library_computes(tmp_path):
     log = [json.loads(x) for x in out.with_name(out.name + ".log.jsonl").read_text().splitlines()]
     assert len(log) == sum(len(m["cells"]) for m in a["maps"].values()) + sum(map(len, a["slices"].values()))
     first = a["maps"]["stickiness_x_H"]["cells"][0]
-    again = rm.cell(rm.config_for_preset("smoke"), **first["knobs"])
+    again = random_mdps.cell(random_mdps.config_for_preset("smoke"), **first["knobs"])
     assert json.loads(json.dumps(again)) == first

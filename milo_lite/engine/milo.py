@@ -91,7 +91,7 @@ class Milo:
     """State of one MILO run: call :meth:`run`; ``history`` holds one dict per iteration."""
 
     def __init__(self, model, offline: dict, expert: dict, policy: GaussianPolicy,
-                 value: ValueFunction, cfg: MiloConfig, terminated_fn=None, eval_fn=None,
+                 value: ValueFunction, cfg: MiloConfig, *, terminated_fn=None, eval_fn=None,
                  out_dir=None, max_state_norm: float | None = None, cost_input_fn=None,
                  bc_expert: dict | None = None, initial_states=None, known_cost_fn=None, penalty=None):
         positive(cfg.iterations, "iterations")

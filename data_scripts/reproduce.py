@@ -87,7 +87,7 @@ def load_result_run(a) -> dict:
     res = mujoco_exp.read_result(res_file)
     policy = mujoco_exp.load_result_policy(res_file, res)
     prep = mujoco_exp.prepare(spec.name, cfg, a.seed, preset, a.data_dir,
-                      cache_dir=mujoco_exp.ensemble_cache_dir(a.results, spec.name, preset))
+                              cache_dir=mujoco_exp.ensemble_cache_dir(a.results, spec.name, preset))
     if prep.fit["key"] != res["ensemble_fit"]["key"]:
         raise ValueError(f"the cached ensemble is not the one of {res_file}")
     return {"preset": preset, "spec": spec, "cfg": cfg, "variant": variant, "folder": folder,
@@ -130,7 +130,7 @@ def cmd_run(a) -> Path:
     check_writable(out.parent), check_writable(scratch)     # now, not after a 15-minute ensemble fit
     t0 = time.time()
     res = mujoco_exp.run(spec.name, a.method, a.seed, preset, data_dir=a.data_dir, scratch=scratch, cfg=cfg,
-                 progress=not a.no_progress, ensemble_cache=mujoco_exp.ensemble_cache_dir(a.results, spec.name, preset))
+                         progress=not a.no_progress, ensemble_cache=mujoco_exp.ensemble_cache_dir(a.results, spec.name, preset))
     policy = res.pop("policy")
     f = res["final"]
     if not all(np.isfinite([f["return_mean"], f["normalized"]])) or \

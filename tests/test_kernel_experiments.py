@@ -6,8 +6,8 @@ import pytest
 from milo_lite.experiments import kernel as kernel_exp
 
 TINY = kernel_exp.KernelConfig(seeds=[0], iterations=2, eval_every=1, eval_episodes=3, n_o_grid=[250, 500],
-                       calibration_draws=2, n_e_grid=[50], behaviour_grid=["random"], sweep_seeds=[0],
-                       gp_n_offline=200, gp_hyper_points=80, gp_features=100, rollouts_per_iter=10)
+                               calibration_draws=2, n_e_grid=[50], behaviour_grid=["random"], sweep_seeds=[0],
+                               gp_n_offline=200, gp_hyper_points=80, gp_features=100, rollouts_per_iter=10)
 
 
 @pytest.fixture

@@ -297,7 +297,7 @@ def test_make_all_datasets_in_parallel_writes_the_serial_bytes(tmp_path):
     one = tmp_path / "serial" / tasks[0] / "smoke" / "offline_random.npz"
     stamp = one.stat().st_mtime_ns
     assert mujoco_data.make_datasets(tasks[0], "smoke", data_dir=tmp_path / "serial", names=["offline_random"],
-                            **size) == {"offline_random": one}
+                                     **size) == {"offline_random": one}
     assert one.stat().st_mtime_ns == stamp
     with pytest.raises(ValueError, match="workers must be an integer"):
         mujoco_data.make_all_datasets(tasks, "smoke", data_dir=tmp_path / "serial", workers=0)

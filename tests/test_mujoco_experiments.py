@@ -117,7 +117,7 @@ def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
     assert (cfg.ensemble_epochs, cfg.iterations, cfg.samples_per_iter) == (40, 300, 40_000)
     base = mujoco_exp.config_for("Walker2d", "cpu")
     assert mujoco_exp.variant_config("Walker2d", "cpu", iterations=base.iterations,
-                             samples_per_iter=base.samples_per_iter) == (base, "main")
+                                     samples_per_iter=base.samples_per_iter) == (base, "main")
     with pytest.raises(ValueError, match="iterations"):
         mujoco_exp.variant_config("Walker2d", "cpu", iterations=0)
     with pytest.raises(ValueError, match="samples_per_iter"):

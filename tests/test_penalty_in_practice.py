@@ -11,7 +11,7 @@ from milo_lite.experiments import kernel as kernel_exp
 from milo_lite.utils import torch_threads
 
 TINY = kernel_exp.KernelConfig(seeds=[0], iterations=2, eval_every=1, eval_episodes=3, gp_n_offline=150,
-                       gp_hyper_points=60, rollouts_per_iter=8)
+                               gp_hyper_points=60, rollouts_per_iter=8)
 
 
 def test_with_a_unit_norm_w_the_imitation_term_is_the_mmd():
@@ -79,7 +79,7 @@ def test_the_tabular_share_splits_milos_optimal_objective():
     shares = tabular_exp.penalty_shares(cfg, seeds=[0, 1])
     for seed, share in zip([0, 1], shares):
         pb = tabular_exp.make_problem(seed, n_good=cfg.pc_n_good, H=cfg.pc_H, n_e=cfg.pc_n_e, n_o=cfg.pc_n_o, lam=cfg.lam,
-                             delta=cfg.delta, detour=True, p_expert=cfg.pc_p_expert, sigma_form=cfg.sigma_form)
+                                      delta=cfg.delta, detour=True, p_expert=cfg.pc_p_expert, sigma_form=cfg.sigma_form)
         pi = tabular_exp.fit_policy(pb, "milo")
         obj = milo_objective(pb.model_mdp, pi, pb.b, pb.d_e)
         e_b = float((occupancy(pb.model_mdp, pi).mean(axis=0) * pb.b).sum())

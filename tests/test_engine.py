@@ -724,6 +724,27 @@ def test_a_killed_ensemble_fit_resumes_from_its_checkpoint_bit_for_bit(tmp_path,
         assert torch.equal(p, q)
 
 
+def test_a_resumed_ensemble_fit_reports_the_time_of_every_segment(tmp_path):
+    """The report's wall_s of a resumed fit adds the killed segment's time (kept in the checkpoint) to
+    the resumed call's: the first segment sleeps 0.5 s after epochs 1 and 2, the second does not."""
+    import time
+    s, a, s2 = toy_transitions()
+    cfg = EnsembleFitConfig(epochs=6, batch_size=64, patience=100)
+
+    def slow_then_stop(row):
+        if row["epoch"] == 3:
+            raise _Interrupt
+        time.sleep(0.5)
+    ckpt = tmp_path / "fit.pt"
+    with pytest.raises(_Interrupt):
+        fit_ensemble(DynamicsEnsemble(3, 1, 2, hidden=(8,)), s, a, s2, cfg, log=slow_then_stop, checkpoint=ckpt)
+    t0 = time.perf_counter()
+    rep = fit_ensemble(DynamicsEnsemble(3, 1, 2, hidden=(8,)), s, a, s2, cfg, checkpoint=ckpt)
+    second = time.perf_counter() - t0
+    assert rep.resumed_from_epoch == 3
+    assert rep.wall_s >= second + 1.0 - 0.05      # both sleeps of the first segment, and the second's own time
+
+
 def test_an_ensemble_fit_checkpoint_of_another_fit_is_refused(tmp_path):
     from milo_lite.io import FileCheckError
     s, a, s2 = toy_transitions()

@@ -476,15 +476,14 @@ def prepare(task: str, cfg: ReproConfig, seed: int, preset: str, data_dir="data"
         with (file_lock(path) if path is not None else nullcontext()):
             ens, fit_info = _cached_ensemble(path, key, device)
             if ens is None:
-                t0 = time.time()
                 ens = fresh
                 # a killed fit resumes from its last epoch (the checkpoint goes once the model is saved)
                 ckpt = path.with_suffix(".fit_checkpoint.pt") if path is not None else None
                 rep = fit_ensemble(ens, offline["s"], offline["a"], offline["s_next"],
                                    replace(fit_cfg, progress=progress), checkpoint=ckpt)
                 fit_info = {"best_epoch": rep.best_epoch, "best_holdout_mse": rep.best_holdout_mse,
-                            "wall_s": time.time() - t0, "key": json.loads(key)}
-                if rep.resumed_from_epoch:   # wall_s then counts from the resume
+                            "wall_s": rep.wall_s, "key": json.loads(key)}
+                if rep.resumed_from_epoch:   # wall_s still covers the whole fit, its earlier segments too
                     fit_info["resumed_from_epoch"] = rep.resumed_from_epoch
                 if path is not None:   # the fit record first, the weights last: the weights mark it whole
                     write_json_atomic(path.with_suffix(".fit.json"), fit_info)

@@ -9,6 +9,7 @@ seed, so the ensemble trains exactly as E separate models would.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -194,6 +195,7 @@ class FitReport:
     best_holdout_mse: list
     history: list = field(default_factory=list)   # per epoch: {"epoch", "train_mse", "holdout_mse": [E]}
     resumed_from_epoch: int = 0                     # > 0: the fit went on from a checkpoint of that epoch
+    wall_s: float = 0.0                             # seconds spent fitting, over every segment of a resumed fit
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -244,7 +246,9 @@ def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig |
     finds the file resumes after its epoch and ends bit for bit where an uninterrupted
     fit would.  A checkpoint of another fit (data size, config, architecture or seeds)
     is refused.  The file is left in place: the caller deletes it once the result is saved.
+    The report's ``wall_s`` adds the time the checkpoint's earlier segments took to this call's.
     """
+    t_start = time.perf_counter()
     cfg = cfg or EnsembleFitConfig()
     for name in ("lr", "batch_size", "epochs"):
         positive(getattr(cfg, name), name)
@@ -289,6 +293,8 @@ def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig |
         active.copy_(saved["active"].to(dev))
         report.history[:] = saved["history"]
         start = report.resumed_from_epoch = int(saved["epoch"])
+        report.wall_s = float(saved.get("wall_s", 0.0))   # a checkpoint written before the field: from the resume
+    earlier = report.wall_s
     epochs = range(start + 1, int(cfg.epochs) + 1) if active.any() else range(0)
     if cfg.progress:
         from tqdm.auto import tqdm
@@ -318,9 +324,10 @@ def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig |
                "holdout_mse": hold_mse.tolist(), "active": active.cpu().tolist()}
         report.history.append(row)
         done = epoch == int(cfg.epochs) or not active.any()
+        report.wall_s = earlier + time.perf_counter() - t_start
         if checkpoint is not None and (epoch % checkpoint_every == 0 or done):
             _save_fit_checkpoint(checkpoint, identity, epoch, model, opt, gens, best, best_epoch, snapshot,
-                                 stale, active, report.history)
+                                 stale, active, report.history, report.wall_s)
         if log is not None:
             log(row)
         if done:
@@ -329,6 +336,7 @@ def fit_ensemble(model: DynamicsEnsemble, s, a, s_next, cfg: EnsembleFitConfig |
         for k in range(E):
             for p, saved in zip(model.parameters(), snapshot[k]):
                 p[k].copy_(saved)
+    report.wall_s = earlier + time.perf_counter() - t_start
     return report
 
 
@@ -344,12 +352,13 @@ def _fit_identity(model: DynamicsEnsemble, cfg: EnsembleFitConfig, n: int, preci
 
 
 def _save_fit_checkpoint(path, identity, epoch, model, opt, gens, best, best_epoch, snapshot, stale, active,
-                         history) -> None:
+                         history, wall_s: float) -> None:
     from ..io import atomic_torch_save
     atomic_torch_save({"identity": identity, "epoch": epoch, "model": model.state_dict(),
                        "optimizer": opt.state_dict(), "generators": [g.get_state() for g in gens],
                        "best": list(best), "best_epoch": list(best_epoch), "snapshot": snapshot,
-                       "stale": stale.clone(), "active": active.cpu().clone(), "history": list(history)}, path)
+                       "stale": stale.clone(), "active": active.cpu().clone(), "history": list(history),
+                       "wall_s": float(wall_s)}, path)
 
 
 def _load_fit_checkpoint(path, identity: str):

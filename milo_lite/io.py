@@ -147,6 +147,32 @@ def field(data: dict, name: str, kind, path, what: str = "file"):
     return v
 
 
+def config_from_dict(cls, data: dict, where: str = "config"):
+    """A config dataclass ``cls`` rebuilt from its ``asdict`` form as a result file stores it (nested
+    configs too, JSON lists back to tuples where the field is a tuple); a key that names no field of
+    ``cls`` is refused by name."""
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    names = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise ValueError(f"{where}: {cls.__name__} has no field {', '.join(map(repr, unknown))} "
+                         f"(its fields: {', '.join(names)})")
+    kw = {}
+    for k, v in data.items():
+        t = hints[k]
+        if dataclasses.is_dataclass(t):
+            if not isinstance(v, dict):
+                raise ValueError(f"{where}.{k} must be a {t.__name__} as a dict, got {v!r}")
+            v = config_from_dict(t, v, f"{where}.{k}")
+        elif (t is tuple or typing.get_origin(t) is tuple) and isinstance(v, list):
+            v = tuple(v)
+        kw[k] = v
+    return cls(**kw)
+
+
 def load_torch(path, what: str = "file", fix: str = "delete it to make it again") -> dict:
     """``torch.load(path, weights_only=True)`` with errors that name the file: missing, empty,
     truncated or not a torch file, or holding anything but tensors and plain values."""

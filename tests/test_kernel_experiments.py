@@ -4,10 +4,12 @@ import json
 import pytest
 
 from milo_lite.experiments import kernel as kernel_exp
+from milo_lite.experiments.pendulum import pendulum_loop
 
-TINY = kernel_exp.KernelConfig(seeds=[0], iterations=2, eval_every=1, eval_episodes=3, n_o_grid=[250, 500],
+TINY = kernel_exp.KernelConfig(seeds=[0], milo=pendulum_loop(iterations=2, rollouts_per_iter=10), eval_every=1,
+                               eval_episodes=3, n_o_grid=[250, 500],
                                calibration_draws=2, n_e_grid=[50], behaviour_grid=["random"], sweep_seeds=[0],
-                               gp_n_offline=200, gp_hyper_points=80, gp_features=100, rollouts_per_iter=10)
+                               gp_n_offline=200, gp_hyper_points=80, gp_features=100)
 
 
 @pytest.fixture
@@ -79,3 +81,37 @@ def test_read_results_recomputes_every_seed_std_as_the_sample_std(tmp_path):
     assert all(e["std"] == pytest.approx(brute) for e in r["knr"]["sweeps"]["n_e"]["bc"])
     assert r["knr"]["milo"]["mean"] == old["mean"] and r["gp"]["eigenvalues"] == v and r["command"] == "x"
     assert kernel_exp.mean_std([3.0])["std"] == 0.0
+
+
+def test_stored_configs_read_back_old_and_new():
+    """A config written by ``asdict`` and through JSON reads back equal (tuples and nested configs
+    restored); the flat files written before the config held its MILO loop read back as the loop
+    the runner built then: each committed cpu file is the cpu preset's config, whose loop holds the
+    file's iterations, rollouts and lambda."""
+    from dataclasses import asdict
+    from pathlib import Path
+    from milo_lite.experiments import pendulum as pendulum_exp
+    from milo_lite.io import config_from_dict
+    for preset in ("smoke", "cpu", "paper"):
+        for cfg in (kernel_exp.config_for_preset(preset), pendulum_exp.config_for_preset(preset)):
+            back = config_from_dict(type(cfg), json.loads(json.dumps(asdict(cfg))))
+            assert back == cfg and isinstance(back.milo.npg, type(cfg.milo.npg))
+    assert kernel_exp.stored_config(json.loads(json.dumps(asdict(TINY)))) == TINY
+    root = Path(__file__).resolve().parents[1] / "results"
+    for path in ("kernel/cpu.json", "offline_rl/pendulum_cpu.json", "penalty/cpu.json"):
+        flat = json.loads((root / path).read_text())["config"]
+        assert "milo" not in flat, path                   # written before: a legacy file
+        cfg = kernel_exp.stored_config(flat)
+        assert cfg == kernel_exp.config_for_preset("cpu"), path
+        assert (cfg.milo.iterations, cfg.milo.rollouts_per_iter, cfg.milo.lambda_penalty) == (
+            flat["iterations"], flat["rollouts_per_iter"], flat["lambda_penalty"])
+    flat = json.loads((root / "penalty/ensemble_cpu.json").read_text())["config"]   # the pendulum ensemble's
+    pcfg = pendulum_exp.stored_config(flat)
+    assert pcfg == pendulum_exp.config_for_preset("cpu") and pcfg.fit.epochs == flat["ensemble_epochs"]
+    assert kernel_exp.stored_config({"seeds": [0]}).milo == kernel_exp.KernelConfig().milo   # a missing key: the default
+    with pytest.raises(ValueError, match=r"KernelConfig\.milo must be a MiloConfig as a dict, got None"):
+        kernel_exp.stored_config({**asdict(TINY), "milo": None})
+    with pytest.raises(ValueError, match="KernelConfig has no field 'iteration'"):
+        kernel_exp.stored_config({**asdict(TINY), "iteration": 3})
+    with pytest.raises(ValueError, match=r"KernelConfig\.milo: MiloConfig has no field 'n_iter'"):
+        kernel_exp.stored_config({**asdict(TINY), "milo": {**asdict(TINY.milo), "n_iter": 3}})

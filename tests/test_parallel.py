@@ -14,8 +14,8 @@ from milo_lite.utils import torch_threads
 
 
 def _tiny_kernel_cfg():
-    return replace(kernel_exp.config_for_preset("smoke"), seeds=[0, 1], iterations=3, eval_every=3, gp_n_offline=200,
-                   n_offline=300, rollouts_per_iter=10, eval_episodes=3, gp_hyper_points=50)
+    return replace(kernel_exp.config_for_preset("smoke"), seeds=[0, 1], milo=pe.pendulum_loop(iterations=3, rollouts_per_iter=10),
+                   eval_every=3, gp_n_offline=200, n_offline=300, eval_episodes=3, gp_hyper_points=50)
 
 
 @pytest.mark.parametrize("fn, arms", [(kernel_exp._knr_seed, kernel_exp.KNR_ARMS), (kernel_exp._gp_seed, kernel_exp.GP_ARMS)], ids=["knr", "gp"])
@@ -84,8 +84,8 @@ def test_a_subset_of_seeds_gets_its_own_shared_values_in_order():
 
 
 def test_pendulum_run_all_workers_equal_serial():
-    cfg = replace(pe.config_for_preset("smoke"), seeds=[0, 1], n_offline=500, ensemble_epochs=2, iterations=2,
-                  rollouts_per_iter=10, eval_every=2, eval_episodes=3)
+    cfg = replace(pe.config_for_preset("smoke"), seeds=[0, 1], n_offline=500, fit=pe.pendulum_fit(epochs=2),
+                  milo=pe.pendulum_loop(iterations=2, rollouts_per_iter=10), eval_every=2, eval_episodes=3)
     with torch_threads(1):
         serial = pe.run_all(cfg, workers=1)
         whole = pe._seed_runs(cfg, 1)            # both arms in one call, as before the split

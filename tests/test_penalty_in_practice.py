@@ -8,10 +8,11 @@ import torch
 from milo_lite.engine import mmd
 from milo_lite.engine.penalties import loop_penalty_terms, penalty_share
 from milo_lite.experiments import kernel as kernel_exp
+from milo_lite.experiments.pendulum import pendulum_loop
 from milo_lite.utils import torch_threads
 
-TINY = kernel_exp.KernelConfig(seeds=[0], iterations=2, eval_every=1, eval_episodes=3, gp_n_offline=150,
-                               gp_hyper_points=60, rollouts_per_iter=8)
+TINY = kernel_exp.KernelConfig(seeds=[0], milo=pendulum_loop(iterations=2, rollouts_per_iter=8), eval_every=1,
+                               eval_episodes=3, gp_n_offline=150, gp_hyper_points=60)
 
 
 def test_with_a_unit_norm_w_the_imitation_term_is_the_mmd():
@@ -64,7 +65,7 @@ def test_the_script_keeps_the_kernel_chapters_runs_and_their_penalty(data_script
     assert p["knr"]["values"] == [knr] and p["gp"]["values"] == [gp]
     assert p["gp_no_penalty"]["values"] != p["gp"]["values"]
     for arm in kernel_exp.PENALTY_ARMS:
-        assert 0 < p[arm]["share"]["mean"] < 1 and p[arm]["lambda"] == TINY.lambda_penalty
+        assert 0 < p[arm]["share"]["mean"] < 1 and p[arm]["lambda"] == TINY.milo.lambda_penalty
     assert not (tmp_path / "p.json.partial.json").exists()
 
 
@@ -95,7 +96,8 @@ def test_the_ensemble_row_keeps_the_practical_chapters_milo_run(data_script, mon
     holds what a result file must."""
     from milo_lite.experiments import pendulum as pendulum_exp
     tiny = pendulum_exp.PendulumMiloConfig(seeds=[0], n_offline=600, n_expert=50, ensemble_hidden=(16, 16),
-                                           ensemble_epochs=2, iterations=2, rollouts_per_iter=6, eval_every=1,
+                                           fit=pendulum_exp.pendulum_fit(epochs=2), eval_every=1,
+                                           milo=pendulum_exp.pendulum_loop(iterations=2, rollouts_per_iter=6),
                                            eval_episodes=2)
     sc = data_script("penalty_ensemble")
     monkeypatch.setattr(sc.pendulum_exp, "config_for_preset", lambda preset: tiny)
@@ -105,6 +107,6 @@ def test_the_ensemble_row_keeps_the_practical_chapters_milo_run(data_script, mon
         chapter = pendulum_exp._seed_runs(tiny, 0, "milo")
     assert json.dumps(e["curves"][0]) == json.dumps(chapter["milo"]) and e["values"] == [chapter["milo"][-1]]
     b, f, lam = e["b"]["mean"], e["mmd"]["mean"], e["lambda"]
-    assert lam == tiny.lambda_penalty and 0 < e["share"]["mean"] < 1
+    assert lam == tiny.milo.lambda_penalty and 0 < e["share"]["mean"] < 1
     assert e["share"]["mean"] == pytest.approx(penalty_share(lam, b, f))
     assert set(r["penalty"]["references"]["ensemble"]) == {"expert", "behaviour"}

@@ -11,7 +11,7 @@ from milo_lite.models.coverage import gaussian_l1
 
 @pytest.fixture(scope="module")
 def prep():
-    cfg = replace(pe.config_for_preset("smoke"), n_offline=600, ensemble_epochs=2, ensemble_hidden=(16, 16))
+    cfg = replace(pe.config_for_preset("smoke"), n_offline=600, fit=pe.pendulum_fit(epochs=2), ensemble_hidden=(16, 16))
     return pe.prepare(cfg, 0)
 
 

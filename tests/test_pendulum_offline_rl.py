@@ -8,11 +8,12 @@ import pytest
 import torch
 
 from milo_lite.experiments import kernel as kernel_exp
+from milo_lite.experiments.pendulum import pendulum_loop
 from milo_lite.envs.pendulum import Pendulum
 from milo_lite.utils import torch_threads
 
-TINY = kernel_exp.KernelConfig(seeds=[0, 1], iterations=2, eval_every=1, eval_episodes=3, gp_n_offline=150,
-                               gp_hyper_points=60, rollouts_per_iter=8)
+TINY = kernel_exp.KernelConfig(seeds=[0, 1], milo=pendulum_loop(iterations=2, rollouts_per_iter=8), eval_every=1,
+                               eval_episodes=3, gp_n_offline=150, gp_hyper_points=60)
 
 
 def test_the_cost_is_the_negative_reward_scaled_into_the_unit_interval():

@@ -20,12 +20,14 @@ import numpy as np
 import torch
 from ..models.coverage import calibration_violations, relative_condition_number, second_moment
 from ..checks import one_of
+from ..engine.milo import MiloConfig
 from ..io import read_json
 from ..models.gp import (GPModel, Kernel, RFFGP, bayes_beta, effective_dimension, fit_hyperparameters, nystrom_eigenvalues)
 from ..models.knr import KNRModel
 from ..envs.pendulum import TASKS, Pendulum, uniform_box
 from ..data.pendulum import load_policies
-from .pendulum import PendulumData, pendulum_data, run_bc, run_milo
+from .pendulum import PendulumData, eval_iterations, pendulum_data, pendulum_loop, run_bc, run_milo
+from .pendulum import stored_config as pendulum_stored_config
 from ..parallel import check_runs, in_arm, per_seed
 from ..presets import get_preset
 from .. import stats
@@ -60,10 +62,9 @@ class KernelConfig:
     point) or 'union' (at ``union_points`` points at once)."""
     union_points: int = 20_000
     """Size of the finite set on which the 'union' radius holds at once (the check uses ~13,000)."""
-    iterations: int = 40
-    """MILO iterations (one NPG step each)."""
-    rollouts_per_iter: int = 100
-    lambda_penalty: float = 0.5
+    milo: MiloConfig = field(default_factory=lambda: pendulum_loop(iterations=40))
+    """The MILO loop, the pendulum chapters' (:func:`~milo_lite.experiments.pendulum.pendulum_loop`;
+    its ``horizon``, ``seed`` and ``use_penalty`` are each run's, and offline RL drops the expert terms)."""
     eval_every: int = 10
     """True-environment evaluation (reporting only) every this many iterations."""
     eval_episodes: int = 30
@@ -91,12 +92,17 @@ def config_for_preset(preset: str | None = None) -> KernelConfig:
     if p == "smoke":
         # sized for about a minute per experiment cell on two cores (AMD EPYC, AVX2); the dataclass
         # defaults, which the cpu preset builds on, run 40 iterations of 100 rollouts on five seeds
-        return KernelConfig(seeds=[0, 1, 2, 3], iterations=30, rollouts_per_iter=50)
+        return KernelConfig(seeds=[0, 1, 2, 3], milo=pendulum_loop(iterations=30, rollouts_per_iter=50))
     if p == "cpu":
-        return KernelConfig(iterations=80, sweep_seeds=[0, 1, 2, 3, 4], calibration_draws=100,
+        return KernelConfig(milo=pendulum_loop(iterations=80), sweep_seeds=[0, 1, 2, 3, 4], calibration_draws=100,
                             n_e_grid=[25, 100, 400, 1000], behaviour_grid=["random", "behaviour_50"])
-    return KernelConfig(seeds=list(range(10)), iterations=150, sweep_seeds=list(range(10)), calibration_draws=200,
-                        n_e_grid=[25, 50, 100, 200, 500, 1000], gp_n_offline=2000)
+    return KernelConfig(seeds=list(range(10)), milo=pendulum_loop(iterations=150), sweep_seeds=list(range(10)),
+                        calibration_draws=200, n_e_grid=[25, 50, 100, 200, 500, 1000], gp_n_offline=2000)
+
+
+def stored_config(data: dict) -> KernelConfig:
+    """The KernelConfig a result file's ``config`` holds, nested or flat (:func:`pendulum.stored_config`)."""
+    return pendulum_stored_config(data, KernelConfig)
 
 
 # data ------------------------------------------------------------------------------
@@ -303,7 +309,7 @@ def knr_experiments(cfg: KernelConfig, sweeps: bool = True, progress=None, worke
         "curves": out["curves"], "mean_penalty": out["mean_penalty"],
         "model_return": {k: mean_std(v) for k, v in out["model_return"].items()},
         "share_beyond_limit": {k: mean_std(v) for k, v in out["share_beyond_limit"].items()},
-        "eval_iterations": [i for i in range(1, cfg.iterations + 1) if i % cfg.eval_every == 0 or i == cfg.iterations],
+        "eval_iterations": eval_iterations(cfg),
         "relative_condition_number": float(np.mean(rcn)), "relative_condition_number_values": rcn,
         "expert_share_beyond_torque_limit": float(np.mean(share_beyond)),
         "density_ratio_finite": bool(np.mean(share_beyond) == 0),
@@ -449,7 +455,7 @@ def gp_compare(cfg: KernelConfig, runs: list, progress=None) -> dict:
     res["curves"] = out["curves"]
     res["model_error"] = {k: mean_std(v) for k, v in out["model_error"].items()}
     res["model_return"] = {k: mean_std(v) for k, v in out["model_return"].items()}
-    res["eval_iterations"] = [i for i in range(1, cfg.iterations + 1) if i % cfg.eval_every == 0 or i == cfg.iterations]
+    res["eval_iterations"] = eval_iterations(cfg)
     res["lengthscales"] = kernels
     res["score"] = "true return of the last iterate (higher is better)"
     return res
@@ -550,7 +556,7 @@ def offline_rl_summary(cfg: KernelConfig, runs: list) -> dict:
         res[arm]["model_return"] = mean_std([r[arm]["model_return"] for r in runs])
         res[arm]["mean_penalty"] = mean_std([r[arm]["mean_penalty"] for r in runs])
         res[arm]["curves"] = [r[arm]["curve"] for r in runs]
-    res["eval_iterations"] = [i for i in range(1, cfg.iterations + 1) if i % cfg.eval_every == 0 or i == cfg.iterations]
+    res["eval_iterations"] = eval_iterations(cfg)
     res["cost"] = f"min(-r(s, a) / {R_REF:.4f}, 1), r the pendulum's reward"
     res["score"] = "true return of the last iterate (higher is better)"
     return res
@@ -586,7 +592,7 @@ def _penalty_seed(cfg: KernelConfig, seed: int, arm: str) -> dict:
     use_penalty = arm != "gp_no_penalty"
     h = run_milo(d, run_cfg, seed, use_penalty, model=model)
     return {arm: {"final": h[-1]["true_return"], "curve": [x["true_return"] for x in h],
-                  **loop_penalty_terms(h, run_cfg.lambda_penalty)},
+                  **loop_penalty_terms(h, run_cfg.milo.lambda_penalty)},
             f"{arm}_references": {"expert": d.returns["expert"], "behaviour": d.returns["behaviour"]}}
 
 
@@ -606,7 +612,7 @@ def penalty_summary(cfg: KernelConfig, runs: list) -> dict:
         res[arm]["curves"] = [r[arm]["curve"] for r in runs]
     res["references"] = {arm: {k: mean_std([r[f"{arm}_references"][k] for r in runs]) for k in ("expert", "behaviour")}
                          for arm in ("knr", "gp")}
-    res["eval_iterations"] = [i for i in range(1, cfg.iterations + 1) if i % cfg.eval_every == 0 or i == cfg.iterations]
+    res["eval_iterations"] = eval_iterations(cfg)
     res["terms"] = ("over the last 10 iterations: b the mean penalty of the rollouts, mmd the MMD to the expert "
                     "pairs, share = lambda b / ((1 - lambda) mmd + lambda b), the penalty's part of the objective")
     res["score"] = "true return of the last iterate (higher is better)"

@@ -2,7 +2,7 @@
 calibration, and the pendulum ensemble's row of the penalty study (chapter "Neural MILO")."""
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +10,7 @@ import torch
 
 from ..engine.bc import BCConfig, behaviour_cloning
 from ..checks import one_of
+from ..io import config_from_dict
 from ..models.coverage import gaussian_l1
 from ..engine.milo import Milo, MiloConfig
 from ..models.ensemble import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble
@@ -24,6 +25,27 @@ from .. import stats
 POLICY_DIR = Path(__file__).resolve().parents[2] / "data" / "pendulum"   # the repository's data/
 
 
+def pendulum_loop(**changes) -> MiloConfig:
+    """The pendulum chapters' MILO loop (KNR, GP and ensemble alike): every setting but the three a
+    run sets itself, ``horizon`` (the simulator's), ``seed`` and ``use_penalty``."""
+    return MiloConfig(**{**dict(iterations=60, rollouts_per_iter=100, lambda_penalty=0.5, progress=False,
+                                npg=NPGConfig(max_kl=0.02, bc_coef=0.1),
+                                pg=PGConfig(gamma=0.99, gae_lambda=0.95, value_epochs=5, value_lr=1e-3, value_batch=256)),
+                         **changes})
+
+
+def pendulum_fit(**changes) -> EnsembleFitConfig:
+    """The pendulum ensemble's fit; ``split_seed`` is set per seed."""
+    return EnsembleFitConfig(**{**dict(epochs=30, lr=1e-3, patience=5), **changes})
+
+
+def eval_iterations(cfg) -> list:
+    """The iterations at which a pendulum run evaluates its policy in the simulator: every
+    ``cfg.eval_every`` and the last."""
+    n = cfg.milo.iterations
+    return [i for i in range(1, n + 1) if i % cfg.eval_every == 0 or i == n]
+
+
 @dataclass
 class PendulumMiloConfig:
     """Sizes of the pendulum experiment."""
@@ -36,14 +58,33 @@ class PendulumMiloConfig:
     """Expert (s, a) pairs (two trajectories' worth), subsampled from a pool of 100 expert trajectories."""
     ensemble_members: int = 4
     ensemble_hidden: tuple = (128, 128)
-    ensemble_epochs: int = 30
-    iterations: int = 60
-    """MILO iterations (one NPG step each)."""
-    rollouts_per_iter: int = 100
-    lambda_penalty: float = 0.5
+    fit: EnsembleFitConfig = field(default_factory=pendulum_fit)
+    """The ensemble's fit (:func:`pendulum_fit`; its ``split_seed`` is each seed's)."""
+    milo: MiloConfig = field(default_factory=pendulum_loop)
+    """The MILO loop: iterations, rollouts, lambda, NPG and critic (:func:`pendulum_loop`; its
+    ``horizon``, ``seed`` and ``use_penalty`` are each run's, and offline RL drops the expert terms)."""
     eval_every: int = 5
     """True-environment evaluation (reporting only) every this many iterations."""
     eval_episodes: int = 30
+
+
+LOOP_FIELDS = ("iterations", "rollouts_per_iter", "lambda_penalty")
+"""The loop's settings the pendulum and kernel configs held themselves before they held a MiloConfig
+(the rest were the runner's literals, now :func:`pendulum_loop`'s defaults)."""
+
+
+def stored_config(data: dict, cls=PendulumMiloConfig):
+    """The config (``cls``: PendulumMiloConfig or KernelConfig) a result file's ``config`` holds: the
+    nested form, or the flat one of the files written before the configs held their loop and fit
+    (their ``iterations``, ``rollouts_per_iter``, ``lambda_penalty`` then are the loop's and
+    ``ensemble_epochs`` the fit's; a key such a file lacks takes ``cls``'s default)."""
+    data, base = dict(data), cls()
+    if "milo" not in data:
+        data["milo"] = asdict(replace(base.milo, **{k: data.pop(k) for k in LOOP_FIELDS if k in data}))
+    if hasattr(base, "fit") and "fit" not in data:
+        legacy = {"epochs": data.pop("ensemble_epochs")} if "ensemble_epochs" in data else {}
+        data["fit"] = asdict(replace(base.fit, **legacy))
+    return config_from_dict(cls, data, cls.__name__)
 
 
 def config_for_preset(preset: str | None = None) -> PendulumMiloConfig:
@@ -51,12 +92,12 @@ def config_for_preset(preset: str | None = None) -> PendulumMiloConfig:
     if p == "smoke":
         # sized for about two minutes on two cores (AMD EPYC, AVX2); the cpu and paper presets
         # build on the dataclass defaults (60 iterations of 100 rollouts)
-        return PendulumMiloConfig(iterations=40, rollouts_per_iter=50)
+        return PendulumMiloConfig(milo=pendulum_loop(iterations=40, rollouts_per_iter=50))
     if p == "cpu":
-        return PendulumMiloConfig(seeds=[0, 1, 2, 3, 4], n_offline=100_000, ensemble_epochs=100, iterations=150,
-                                  ensemble_hidden=(256, 256))
+        return PendulumMiloConfig(seeds=[0, 1, 2, 3, 4], n_offline=100_000, fit=pendulum_fit(epochs=100),
+                                  milo=pendulum_loop(iterations=150), ensemble_hidden=(256, 256))
     return PendulumMiloConfig(seeds=list(range(5)), n_offline=1_000_000, ensemble_hidden=(1024, 1024),
-                              ensemble_epochs=300, iterations=300, rollouts_per_iter=400)
+                              fit=pendulum_fit(epochs=300), milo=pendulum_loop(iterations=300, rollouts_per_iter=400))
 
 
 @dataclass
@@ -105,8 +146,7 @@ def prepare(cfg: PendulumMiloConfig, seed: int, policy_dir=POLICY_DIR) -> Pendul
     ens = DynamicsEnsemble(2, 1, cfg.ensemble_members, cfg.ensemble_hidden,
                            member_seeds=[100 * seed + k for k in range(cfg.ensemble_members)])
     off = data.offline
-    fit_ensemble(ens, off["s"], off["a"], off["s_next"],
-                 EnsembleFitConfig(epochs=cfg.ensemble_epochs, lr=1e-3, patience=5, split_seed=seed))
+    fit_ensemble(ens, off["s"], off["a"], off["s_next"], replace(cfg.fit, split_seed=seed))
     return replace(data, ensemble=ens)
 
 
@@ -132,16 +172,13 @@ def run_milo(prep: PendulumData, cfg: PendulumMiloConfig, seed: int, use_penalty
     val = ValueFunction(2, hidden=(64, 64), features=PendulumFeatures(),
                         generator=torch.Generator().manual_seed(seed + 1))
     def evaluate(policy, iteration):   # reporting only: the loop never reads it
-        if iteration % cfg.eval_every and iteration != cfg.iterations:
+        if iteration % cfg.eval_every and iteration != cfg.milo.iterations:
             return {"true_return": float("nan")}
         return {"true_return": evaluate_policy(env, policy, n=cfg.eval_episodes)["mean"]}
 
     # offline RL learns from the offline data alone: no BC term on expert pairs, no starts from them
-    rl = {"expert_start_fraction": 0.0} if known_cost_fn is not None else {}
-    mcfg = MiloConfig(iterations=cfg.iterations, rollouts_per_iter=cfg.rollouts_per_iter, horizon=env.horizon,
-                      lambda_penalty=cfg.lambda_penalty, use_penalty=use_penalty, seed=seed, progress=False,
-                      npg=NPGConfig(max_kl=0.02, bc_coef=0.0 if rl else 0.1), **rl,
-                      pg=PGConfig(gamma=0.99, gae_lambda=0.95, value_epochs=5, value_lr=1e-3, value_batch=256))
+    rl = dict(expert_start_fraction=0.0, npg=replace(cfg.milo.npg, bc_coef=0.0)) if known_cost_fn is not None else {}
+    mcfg = replace(cfg.milo, horizon=env.horizon, use_penalty=use_penalty, seed=seed, **rl)
     m = Milo(prep.ensemble if model is None else model, prep.offline, prep.expert, pol, val, mcfg, eval_fn=evaluate, out_dir=out_dir,
              cost_input_fn=cost_input, known_cost_fn=known_cost_fn)
     h = m.run()
@@ -193,7 +230,7 @@ def run_all(cfg: PendulumMiloConfig, workers: int = 1, preps: list | None = None
     runs = seed_runs(cfg, ARMS, workers, preps) if runs is None else check_runs(runs, cfg, ARMS)
     keys = ("bc_expert", "bc_offline_expert", "milo", "milo_no_penalty", "expert", "behaviour")
     out = {k: [r[k] for r in runs] for k in keys}
-    out["iterations"] = list(range(1, cfg.iterations + 1))
+    out["iterations"] = list(range(1, cfg.milo.iterations + 1))
     for k in ("milo", "milo_no_penalty"):
         out[k] = np.array(out[k])
     return out
@@ -257,7 +294,7 @@ def _penalty_seed(cfg: PendulumMiloConfig, seed: int) -> dict:
     prep = prepare(cfg, seed)
     h = run_milo(prep, cfg, seed, True)
     return {"ensemble": {"final": h[-1]["true_return"], "curve": [x["true_return"] for x in h],
-                         **loop_penalty_terms(h, cfg.lambda_penalty)},
+                         **loop_penalty_terms(h, cfg.milo.lambda_penalty)},
             "ensemble_references": {
                 "expert": evaluate_policy(prep.env, prep.policies["expert"])["mean"],
                 "behaviour": evaluate_policy(prep.env, prep.policies["behaviour_50"], deterministic=False)["mean"]}}
@@ -279,7 +316,7 @@ def penalty_summary(cfg: PendulumMiloConfig, runs: list) -> dict:
     res["ensemble"]["curves"] = [x["curve"] for x in r]
     res["references"] = {"ensemble": {k: stats.mean_std([x["ensemble_references"][k] for x in runs], values=True)
                                       for k in ("expert", "behaviour")}}
-    res["eval_iterations"] = [i for i in range(1, cfg.iterations + 1) if i % cfg.eval_every == 0 or i == cfg.iterations]
+    res["eval_iterations"] = eval_iterations(cfg)
     res["terms"] = ("over the last 10 iterations: b the mean penalty of the rollouts, mmd the MMD to the expert "
                     "pairs, share = lambda b / ((1 - lambda) mmd + lambda b), the penalty's part of the objective")
     res["score"] = "true return of the last iterate (higher is better)"

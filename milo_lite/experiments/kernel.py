@@ -26,7 +26,7 @@ from ..models.gp import (GPModel, Kernel, RFFGP, bayes_beta, effective_dimension
 from ..models.knr import KNRModel
 from ..envs.pendulum import TASKS, Pendulum, uniform_box
 from ..data.pendulum import load_policies
-from .pendulum import PendulumData, eval_iterations, pendulum_data, pendulum_loop, run_bc, run_milo
+from .pendulum import PendulumAgent, PendulumData, eval_iterations, pendulum_data, pendulum_loop, run_bc, run_milo
 from .pendulum import stored_config as pendulum_stored_config
 from ..parallel import check_runs, in_arm, per_seed
 from ..presets import get_preset
@@ -65,6 +65,8 @@ class KernelConfig:
     milo: MiloConfig = field(default_factory=lambda: pendulum_loop(iterations=40))
     """The MILO loop, the pendulum chapters' (:func:`~milo_lite.experiments.pendulum.pendulum_loop`;
     its ``horizon``, ``seed`` and ``use_penalty`` are each run's, and offline RL drops the expert terms)."""
+    agent: PendulumAgent = field(default_factory=PendulumAgent)
+    """The policy's initial spread, the critic's layers and BC's epochs (the pendulum chapters')."""
     eval_every: int = 10
     """True-environment evaluation (reporting only) every this many iterations."""
     eval_episodes: int = 30
@@ -211,6 +213,19 @@ def _milo_return(prep, cfg, seed, model, use_penalty=True) -> dict:
             "share_beyond_limit": float((b.a.abs() > cfg.torque_limit + 1e-6).double().mean())}
 
 
+def _seed_arms(d: PendulumData, cfg: KernelConfig, seed: int, arm: str | None, diagnostics, loops: dict) -> dict:
+    """One seed's share of a comparison whose first arm in ``loops`` (name: (model, use_penalty)) also
+    carries ``diagnostics()``, BC and the reference returns: ``arm`` None runs every arm."""
+    lead = next(iter(loops))
+    r = {**diagnostics(), "bc": run_bc(d, cfg, seed)} if in_arm(arm, lead) else {}
+    for key, (model, use_penalty) in loops.items():
+        if in_arm(arm, key):
+            r[key] = _milo_return(d, cfg, seed, model, use_penalty)
+    if in_arm(arm, lead):
+        r["expert"], r["behaviour"] = d.returns["expert"], d.returns["behaviour"]
+    return r
+
+
 @torch.no_grad()
 def model_return(env: Pendulum, model, policy, n: int, seed: int = 12345) -> float:
     """The policy's return inside the model, from the start states :func:`evaluate_policy` uses.
@@ -261,19 +276,13 @@ def _knr_seed(cfg: KernelConfig, seed: int, arm: str | None = None) -> dict:
     one_of(arm, "arm", KNR_ARMS, none_ok=True)
     d = make_data("pendulum", cfg, seed)
     m = fit_knr(d.env, d.offline, cfg)
-    r = {}
-    if in_arm(arm, "milo"):
+
+    def diagnostics():
         c = relative_condition_number(second_moment(d.env.features(d.pool["s"], d.pool["a"])),
                                       second_moment(d.env.features(d.offline["s"], d.offline["a"])))
-        r = {"beta": m.beta, "rcn": c.value,
-             "share_beyond": float((d.pool["a"].abs() > cfg.torque_limit + 1e-6).double().mean()),
-             "bc": run_bc(d, seed)}
-    for key, pen in (("milo", True), ("milo_no_penalty", False)):
-        if in_arm(arm, key):
-            r[key] = _milo_return(d, cfg, seed, m, pen)
-    if in_arm(arm, "milo"):
-        r["expert"], r["behaviour"] = d.returns["expert"], d.returns["behaviour"]
-    return r
+        return {"beta": m.beta, "rcn": c.value,
+                "share_beyond": float((d.pool["a"].abs() > cfg.torque_limit + 1e-6).double().mean())}
+    return _seed_arms(d, cfg, seed, arm, diagnostics, {"milo": (m, True), "milo_no_penalty": (m, False)})
 
 
 def knr_runs(cfg: KernelConfig, arms=KNR_ARMS, workers: int | None = 1) -> list:
@@ -374,7 +383,7 @@ def knr_sweeps(cfg: KernelConfig, progress=None) -> dict:
             for seed in cfg.sweep_seeds:
                 d = make_data("pendulum", cfg, seed, **({"n_expert": v} if axis == "n_e" else {"behaviour": v}))
                 m = fit_knr(d.env, d.offline, cfg)
-                row["bc"].append(run_bc(d, seed))
+                row["bc"].append(run_bc(d, cfg, seed))
                 row["milo"].append(_milo_return(d, cfg, seed, m, True)["final"])
                 row["milo_no_penalty"].append(_milo_return(d, cfg, seed, m, False)["final"])
             for k in row:
@@ -398,20 +407,14 @@ def _gp_seed(cfg: KernelConfig, seed: int, arm: str | None = None) -> dict:
     d = make_data("pendulum_nonknr", gcfg, seed, n_offline=cfg.gp_n_offline)
     gp = fit_gp(d.env, d.offline, gcfg, seed) if in_arm(arm, "milo_gp") else None
     knr = fit_knr(d.env, d.offline, gcfg, "union")
-    r = {}
-    if in_arm(arm, "milo_gp"):
+
+    def diagnostics():
         s, a = d.pool["s"], d.pool["a"]
         truth = d.env.mean_next(s, a)
-        r = {"lengthscales": gp.kernel.lengthscales.tolist(),
-             "error_gp": float((gp.predict_mean(s, a) - truth).norm(dim=-1).mean()),
-             "error_knr": float((knr.predict_mean(s, a) - truth).norm(dim=-1).mean()),
-             "bc": run_bc(d, seed)}
-    for key, model in (("milo_gp", gp), ("milo_knr", knr)):
-        if in_arm(arm, key):
-            r[key] = _milo_return(d, gcfg, seed, model, True)
-    if in_arm(arm, "milo_gp"):
-        r["expert"], r["behaviour"] = d.returns["expert"], d.returns["behaviour"]
-    return r
+        return {"lengthscales": gp.kernel.lengthscales.tolist(),
+                "error_gp": float((gp.predict_mean(s, a) - truth).norm(dim=-1).mean()),
+                "error_knr": float((knr.predict_mean(s, a) - truth).norm(dim=-1).mean())}
+    return _seed_arms(d, gcfg, seed, arm, diagnostics, {"milo_gp": (gp, True), "milo_knr": (knr, True)})
 
 
 def gp_experiments(cfg: KernelConfig, progress=None, workers: int = 1, parts=("compare", "information", "calibration")) -> dict:

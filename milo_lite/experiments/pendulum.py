@@ -39,6 +39,18 @@ def pendulum_fit(**changes) -> EnsembleFitConfig:
     return EnsembleFitConfig(**{**dict(epochs=30, lr=1e-3, patience=5), **changes})
 
 
+@dataclass
+class PendulumAgent:
+    """The pendulum chapters' policy, critic and BC (KNR, GP and ensemble alike)."""
+
+    log_std_init: float = -0.5
+    """Initial log-std of MILO's policy (BC's starts at 0 and learns its own)."""
+    value_hidden: tuple = (64, 64)
+    """Hidden layers of the critic (on :class:`~milo_lite.envs.pendulum.PendulumFeatures`)."""
+    bc_epochs: int = 300
+    """Epochs of BC on the expert pairs (on offline + expert: as many gradient steps)."""
+
+
 def eval_iterations(cfg) -> list:
     """The iterations at which a pendulum run evaluates its policy in the simulator: every
     ``cfg.eval_every`` and the last."""
@@ -63,6 +75,8 @@ class PendulumMiloConfig:
     milo: MiloConfig = field(default_factory=pendulum_loop)
     """The MILO loop: iterations, rollouts, lambda, NPG and critic (:func:`pendulum_loop`; its
     ``horizon``, ``seed`` and ``use_penalty`` are each run's, and offline RL drops the expert terms)."""
+    agent: PendulumAgent = field(default_factory=PendulumAgent)
+    """The policy's initial spread, the critic's layers and BC's epochs."""
     eval_every: int = 5
     """True-environment evaluation (reporting only) every this many iterations."""
     eval_episodes: int = 30
@@ -150,8 +164,11 @@ def prepare(cfg: PendulumMiloConfig, seed: int, policy_dir=POLICY_DIR) -> Pendul
     return replace(data, ensemble=ens)
 
 
-def run_bc(prep: PendulumData, seed: int, data: str = "expert", epochs: int = 300) -> float:
+def run_bc(prep: PendulumData, cfg, seed: int, data: str = "expert") -> float:
+    """The true return of BC (NLL) on ``prep``'s expert pairs, or on offline + expert with as many
+    gradient steps; ``cfg`` (a PendulumMiloConfig or KernelConfig) gives the epochs."""
     s, a = prep.expert["s"], prep.expert["a"]
+    epochs = cfg.agent.bc_epochs
     if data == "offline_expert":
         s, a = torch.cat([s, prep.offline["s"]]), torch.cat([a, prep.offline["a"]])
         epochs = max(1, epochs * len(prep.expert["s"]) // len(s))     # same number of gradient steps
@@ -168,8 +185,8 @@ def run_milo(prep: PendulumData, cfg: PendulumMiloConfig, seed: int, use_penalty
 
     Returns the history (and the final policy with ``return_policy``)."""
     env = prep.env
-    pol = new_policy(torch.Generator().manual_seed(seed), log_std_init=-0.5)
-    val = ValueFunction(2, hidden=(64, 64), features=PendulumFeatures(),
+    pol = new_policy(torch.Generator().manual_seed(seed), log_std_init=cfg.agent.log_std_init)
+    val = ValueFunction(2, hidden=cfg.agent.value_hidden, features=PendulumFeatures(),
                         generator=torch.Generator().manual_seed(seed + 1))
     def evaluate(policy, iteration):   # reporting only: the loop never reads it
         if iteration % cfg.eval_every and iteration != cfg.milo.iterations:
@@ -204,7 +221,7 @@ def _seed_runs(cfg: PendulumMiloConfig, seed: int, arm: str | None = None, prep:
     prep = prepare(cfg, seed) if prep is None else prep
     r = {}
     if in_arm(arm, "milo"):
-        r = {"bc_expert": run_bc(prep, seed, "expert"), "bc_offline_expert": run_bc(prep, seed, "offline_expert")}
+        r = {"bc_expert": run_bc(prep, cfg, seed, "expert"), "bc_offline_expert": run_bc(prep, cfg, seed, "offline_expert")}
     for key, pen in (("milo", True), ("milo_no_penalty", False)):
         if in_arm(arm, key):
             r[key] = [h["true_return"] for h in run_milo(prep, cfg, seed, pen)]

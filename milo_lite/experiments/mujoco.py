@@ -224,90 +224,85 @@ class Variant:
     takes on the offline transitions ('data'); results go to <preset>/known_cost_range_data/"""
 
     def apply(self, task: str, preset: str | None) -> tuple:
-        """(the preset's config with this change, the variant's folder name)."""
-        return variant_config(task, preset, **asdict(self))
+        """(the preset's config with this change, validated, and the variant's folder name, 'main' if none)."""
+        cfg = base = config_for(task, preset)
+        one_of(self.state_norm, "state_norm", STATE_NORM_RULES, none_ok=True)
+        one_of(self.rff_kind, "rff_kind", RFF_KINDS, none_ok=True)
+        one_of(self.known_cost_range, "known_cost_range", KNOWN_COST_RANGES, none_ok=True)
+        if self.lambda_penalty is not None:
+            check_lambda(self.lambda_penalty)     # before an ensemble fit, not after it
+        # every budget is bounded here, before any data is read or any ensemble fitted
+        number_in(self.max_kl, "max_kl", 0.0, 10.0, lo_open=True, none_ok=True)
+        number_in(self.cg_damping, "cg_damping", 0.0, 1.0, none_ok=True)
+        integer(self.n_expert, "n_expert", 1, MAX_ROWS, none_ok=True)
+        integer(self.expert_trajectories, "expert_trajectories", 0, mujoco_data.MAX_EXPERT_EPISODES)
+        for name, value, hi in (("ensemble_epochs", self.ensemble_epochs, 100_000), ("iterations", self.iterations, 1_000_000),
+                                ("samples_per_iter", self.samples_per_iter, MAX_SAMPLES_PER_ITER)):
+            integer(value, name, 1, hi, none_ok=True)
+        if self.max_kl is not None and self.max_kl != cfg.npg.max_kl:
+            cfg = replace(cfg, npg=replace(cfg.npg, max_kl=float(self.max_kl)))
+        if self.offline != "main" and self.offline not in OFFLINE_LEVELS:
+            raise ValueError(f"offline must be 'main' or one of {OFFLINE_LEVELS}, got {self.offline!r}")
+        parts = []
+        if self.offline != "main" and self.offline != main_offline(task):
+            parts.append(f"offline_{self.offline.replace('behaviour_', 'b')}")
+        if self.n_expert is not None and self.n_expert != cfg.n_expert:
+            parts.append(f"expert_pairs{self.n_expert}")
+        if self.expert_trajectories:
+            parts.append(f"expert_traj{self.expert_trajectories}")
+        if self.max_kl is not None and self.max_kl != base.npg.max_kl:
+            parts.append(f"max_kl{self.max_kl:g}")
+        # the NPG step's two departures from the authors' / the paper's loop, one flag each
+        if self.plain_step and base.npg.line_search:
+            # the authors' step sqrt(delta / x'Fx) with no backtracking: its quadratic-model KL is delta / 2
+            cfg = replace(cfg, npg=replace(cfg.npg, line_search=False, max_kl=cfg.npg.max_kl / 2))
+            parts.append("plain_step")
+        if self.cg_damping is not None and self.cg_damping != base.npg.cg_damping:
+            cfg = replace(cfg, npg=replace(cfg.npg, cg_damping=float(self.cg_damping)))
+            parts.append(f"cg_damping{self.cg_damping:g}")
+        if self.reset_starts is not None and self.reset_starts != base.initial_start_fraction:
+            if not 0 <= self.reset_starts <= 1 - 0.2:
+                raise ValueError(f"reset_starts must lie in [0, 0.8] (0.2 start from expert states), got {self.reset_starts}")
+            cfg = replace(cfg, initial_start_fraction=float(self.reset_starts))
+            parts.append(f"reset_starts{self.reset_starts:g}")
+        # the integer budgets: (config field, value asked, folder prefix)
+        for name, value, prefix in (("ensemble_epochs", self.ensemble_epochs, "ensemble_epochs"),
+                                    ("iterations", self.iterations, "iterations"),
+                                    ("samples_per_iter", self.samples_per_iter, "samples")):
+            if value is not None and value != getattr(base, name):
+                cfg = replace(cfg, **{name: int(value)})
+                parts.append(f"{prefix}{value}")
+        if self.fill_samples and not base.fill_samples:
+            cfg = replace(cfg, fill_samples=True)
+            parts.append("fill_samples")
+        # the authors' model-rollout rules, one flag each
+        if self.clip_actions and not base.clip_actions:
+            cfg = replace(cfg, clip_actions=True)
+            parts.append("clip_actions")
+        if self.state_norm is not None and self.state_norm != base.state_norm:
+            cfg = replace(cfg, state_norm=self.state_norm)
+            parts.append(f"state_norm_{self.state_norm}")
+        if self.rff_kind is not None and self.rff_kind != base.rff_kind:
+            cfg = replace(cfg, rff_kind=self.rff_kind)
+            parts.append(f"rff_{self.rff_kind}")
+        if self.known_cost_range is not None and self.known_cost_range != base.known_cost_range:
+            cfg = replace(cfg, known_cost_range=self.known_cost_range)
+            parts.append(f"known_cost_range_{self.known_cost_range}")
+        lam = self.lambda_penalty
+        if lam is not None and lam != PAPER_LAMBDA[get_task(task).name]:
+            parts.append(f"lambda{lam:g}")
+        else:
+            lam = None     # the paper's: the main run's config
+        cfg = replace(cfg, offline=self.offline, n_expert=cfg.n_expert if self.n_expert is None else self.n_expert,
+                      expert_trajectories=self.expert_trajectories,
+                      lambda_penalty=cfg.lambda_penalty if lam is None else float(lam))
+        return cfg, "_".join(parts) or "main"
 
 
-def variant_config(task: str, preset: str | None, *, offline: str = "main", n_expert: int | None = None,
-                   expert_trajectories: int = 0, max_kl: float | None = None,
-                   lambda_penalty: float | None = None, reset_starts: float | None = None,
-                   ensemble_epochs: int | None = None, iterations: int | None = None,
-                   samples_per_iter: int | None = None, fill_samples: bool = False,
-                   clip_actions: bool = False, state_norm: str | None = None, rff_kind: str | None = None,
-                   plain_step: bool = False, cg_damping: float | None = None,
-                   known_cost_range: str | None = None) -> tuple:
-    """The preset's config with one experiment's change, and the variant's folder name ('main' if none)."""
-    cfg = base = config_for(task, preset)
-    one_of(state_norm, "state_norm", STATE_NORM_RULES, none_ok=True)
-    one_of(rff_kind, "rff_kind", RFF_KINDS, none_ok=True)
-    one_of(known_cost_range, "known_cost_range", KNOWN_COST_RANGES, none_ok=True)
-    if lambda_penalty is not None:
-        check_lambda(lambda_penalty)     # before an ensemble fit, not after it
-    # every budget is bounded here, before any data is read or any ensemble fitted
-    number_in(max_kl, "max_kl", 0.0, 10.0, lo_open=True, none_ok=True)
-    number_in(cg_damping, "cg_damping", 0.0, 1.0, none_ok=True)
-    integer(n_expert, "n_expert", 1, MAX_ROWS, none_ok=True)
-    integer(expert_trajectories, "expert_trajectories", 0, mujoco_data.MAX_EXPERT_EPISODES)
-    for name, value, hi in (("ensemble_epochs", ensemble_epochs, 100_000), ("iterations", iterations, 1_000_000),
-                            ("samples_per_iter", samples_per_iter, MAX_SAMPLES_PER_ITER)):
-        integer(value, name, 1, hi, none_ok=True)
-    if max_kl is not None and max_kl != cfg.npg.max_kl:
-        cfg = replace(cfg, npg=replace(cfg.npg, max_kl=float(max_kl)))
-    if offline != "main" and offline not in OFFLINE_LEVELS:
-        raise ValueError(f"offline must be 'main' or one of {OFFLINE_LEVELS}, got {offline!r}")
-    parts = []
-    if offline != "main" and offline != main_offline(task):
-        parts.append(f"offline_{offline.replace('behaviour_', 'b')}")
-    if n_expert is not None and n_expert != cfg.n_expert:
-        parts.append(f"expert_pairs{n_expert}")
-    if expert_trajectories:
-        parts.append(f"expert_traj{expert_trajectories}")
-    if max_kl is not None and max_kl != base.npg.max_kl:
-        parts.append(f"max_kl{max_kl:g}")
-    # the NPG step's two departures from the authors' / the paper's loop, one flag each
-    if plain_step and base.npg.line_search:
-        # the authors' step sqrt(delta / x'Fx) with no backtracking: its quadratic-model KL is delta / 2
-        cfg = replace(cfg, npg=replace(cfg.npg, line_search=False, max_kl=cfg.npg.max_kl / 2))
-        parts.append("plain_step")
-    if cg_damping is not None and cg_damping != base.npg.cg_damping:
-        cfg = replace(cfg, npg=replace(cfg.npg, cg_damping=float(cg_damping)))
-        parts.append(f"cg_damping{cg_damping:g}")
-    if reset_starts is not None and reset_starts != base.initial_start_fraction:
-        if not 0 <= reset_starts <= 1 - 0.2:
-            raise ValueError(f"reset_starts must lie in [0, 0.8] (0.2 start from expert states), got {reset_starts}")
-        cfg = replace(cfg, initial_start_fraction=float(reset_starts))
-        parts.append(f"reset_starts{reset_starts:g}")
-    # the integer budgets: (config field, value asked, folder prefix)
-    for name, value, prefix in (("ensemble_epochs", ensemble_epochs, "ensemble_epochs"),
-                                ("iterations", iterations, "iterations"),
-                                ("samples_per_iter", samples_per_iter, "samples")):
-        if value is not None and value != getattr(base, name):
-            cfg = replace(cfg, **{name: int(value)})
-            parts.append(f"{prefix}{value}")
-    if fill_samples and not base.fill_samples:
-        cfg = replace(cfg, fill_samples=True)
-        parts.append("fill_samples")
-    # the authors' model-rollout rules, one flag each
-    if clip_actions and not base.clip_actions:
-        cfg = replace(cfg, clip_actions=True)
-        parts.append("clip_actions")
-    if state_norm is not None and state_norm != base.state_norm:
-        cfg = replace(cfg, state_norm=state_norm)
-        parts.append(f"state_norm_{state_norm}")
-    if rff_kind is not None and rff_kind != base.rff_kind:
-        cfg = replace(cfg, rff_kind=rff_kind)
-        parts.append(f"rff_{rff_kind}")
-    if known_cost_range is not None and known_cost_range != base.known_cost_range:
-        cfg = replace(cfg, known_cost_range=known_cost_range)
-        parts.append(f"known_cost_range_{known_cost_range}")
-    if lambda_penalty is not None and lambda_penalty != PAPER_LAMBDA[get_task(task).name]:
-        parts.append(f"lambda{lambda_penalty:g}")
-    else:
-        lambda_penalty = None     # the paper's: the main run's config
-    cfg = replace(cfg, offline=offline, n_expert=cfg.n_expert if n_expert is None else n_expert,
-                  expert_trajectories=expert_trajectories,
-                  lambda_penalty=cfg.lambda_penalty if lambda_penalty is None else float(lambda_penalty))
-    return cfg, "_".join(parts) or "main"
+def variant_config(task: str, preset: str | None, **changes) -> tuple:
+    """The preset's config with one experiment's change (``changes``: :class:`Variant`'s fields), and
+    the variant's folder name ('main' if none)."""
+    return Variant(**changes).apply(task, preset)
 
 
 def paper_score(task: str, method: str, variant: str = "main"):

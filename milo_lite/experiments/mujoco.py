@@ -604,6 +604,11 @@ def resumable(old: dict, new: dict) -> bool:
     return n_old <= n_new and {**old, "config": old_cfg} == {**new, "config": new_cfg}
 
 
+CHECKPOINT_EVERY = 5
+"""Loop iterations between a MuJoCo run's checkpoints (in ``results/<task>/scratch/``): a killed
+run loses at most this many; it does not change the run's numbers, so no config holds it."""
+
+
 def milo_config(task: str, cfg: ReproConfig, seed: int, use_penalty: bool, progress: bool = False,
                 rl: bool = False) -> MiloConfig:
     """The MILO loop's settings of one run of ``cfg`` (the paper's lambda unless cfg sets one). With
@@ -616,7 +621,7 @@ def milo_config(task: str, cfg: ReproConfig, seed: int, use_penalty: bool, progr
         min_samples=cfg.samples_per_iter if cfg.fill_samples else None,
         horizon=spec.horizon, lambda_penalty=penalty_weight(task, cfg, "rl" if rl else "milo"), use_penalty=use_penalty,
         seed=10_000 + seed, normalize_w=cfg.normalize_w, cost_clip=cfg.cost_clip, npg=cfg.npg,
-        pg=cfg.pg, progress=progress, checkpoint_every=5,
+        pg=cfg.pg, progress=progress, checkpoint_every=CHECKPOINT_EVERY,
         initial_start_fraction=cfg.initial_start_fraction, rff_kind=cfg.rff_kind,
         action_clip=symmetric_bound(task) if cfg.clip_actions else None), **rl_fields})
 

@@ -108,13 +108,13 @@ def test_variant_configs_and_folders(fake_hopper_data, tmp_path):
     assert v == "ensemble_epochs40_fill_samples" and cfg.fill_samples and not mujoco_exp.config_for("Walker2d", "cpu").fill_samples
     assert mujoco_exp.config_for("Hopper", "paper").fill_samples and mujoco_exp.variant_config("Hopper", "paper", fill_samples=True)[1] == "main"
     cfg, v = mujoco_exp.variant_config("Walker2d", "cpu", ensemble_epochs=40)
-    assert v == "ensemble_epochs40" and cfg.ensemble_epochs == 40
-    assert mujoco_exp.variant_config("Walker2d", "cpu", ensemble_epochs=mujoco_exp.config_for("Walker2d", "cpu").ensemble_epochs)[1] == "main"
+    assert v == "ensemble_epochs40" and cfg.fit.epochs == 40
+    assert mujoco_exp.variant_config("Walker2d", "cpu", ensemble_epochs=mujoco_exp.config_for("Walker2d", "cpu").fit.epochs)[1] == "main"
     with pytest.raises(ValueError, match="ensemble_epochs"):
         mujoco_exp.variant_config("Walker2d", "cpu", ensemble_epochs=0)
     cfg, v = mujoco_exp.variant_config("Walker2d", "cpu", ensemble_epochs=40, iterations=300, samples_per_iter=40_000)
     assert v == "ensemble_epochs40_iterations300_samples40000"
-    assert (cfg.ensemble_epochs, cfg.iterations, cfg.samples_per_iter) == (40, 300, 40_000)
+    assert (cfg.fit.epochs, cfg.iterations, cfg.samples_per_iter) == (40, 300, 40_000)
     base = mujoco_exp.config_for("Walker2d", "cpu")
     assert mujoco_exp.variant_config("Walker2d", "cpu", iterations=base.iterations,
                                      samples_per_iter=base.samples_per_iter) == (base, "main")
@@ -327,6 +327,34 @@ def test_a_finished_run_extends_to_more_iterations_as_one_longer_run(fake_hopper
         mujoco_exp.run("Hopper", "milo", 0, cfg=replace(long_, bc_epochs=7, lambda_penalty=1.0), scratch=tmp_path / "a", **kw)
 
 
+def test_every_committed_config_reads_back_as_the_config_it_was():
+    """stored_config reads each committed MuJoCo result's config, flat (written before ReproConfig
+    held its fit) or nested: the flat ensemble_epochs and ensemble_lr become the fit's, every other
+    stored value is the config's; each preset's config survives the JSON round trip; a config with
+    both forms, or a key no field has, is refused by name."""
+    from dataclasses import asdict
+    files = [f for f in (ROOT / "results").glob("*/*/**/*_seed*.json")
+             if "scratch" not in f.parts and "diagnostics" not in f.parts]
+    assert len(files) > 200
+    for f in files:
+        stored = json.loads(f.read_text())["config"]
+        cfg = mujoco_exp.stored_config(stored)
+        back = json.loads(json.dumps(asdict(cfg)))
+        if "fit" not in stored:
+            assert (cfg.fit.epochs, cfg.fit.lr) == (stored["ensemble_epochs"], stored["ensemble_lr"]), f
+            stored = {k: v for k, v in stored.items() if k not in mujoco_exp.LEGACY_FIT_FIELDS}
+        assert all(back[k] == v for k, v in stored.items() if k != "fit"), f
+    for task in ("Hopper", "Walker2d", "Humanoid"):
+        for preset in ("smoke", "cpu", "paper"):
+            cfg = mujoco_exp.config_for(task, preset)
+            assert mujoco_exp.stored_config(json.loads(json.dumps(asdict(cfg)))) == cfg
+    cfg = asdict(mujoco_exp.config_for("Hopper", "cpu"))
+    with pytest.raises(ValueError, match="both 'fit' and the flat"):
+        mujoco_exp.stored_config({**cfg, "ensemble_epochs": 3})
+    with pytest.raises(ValueError, match="ReproConfig has no field 'ensemble_width'"):
+        mujoco_exp.stored_config({**cfg, "ensemble_width": 3})
+
+
 def test_resumable_lets_only_the_iteration_count_grow_and_new_fields_keep_their_defaults():
     from dataclasses import asdict
     key = lambda cfg, **kw: json.loads(json.dumps({"data": {"n": 5}, "config": asdict(cfg), **kw}))
@@ -338,6 +366,12 @@ def test_resumable_lets_only_the_iteration_count_grow_and_new_fields_keep_their_
     assert not mujoco_exp.resumable(old, {**key(cfg), "data": {"n": 6}})
     del old["config"]["initial_start_fraction"]          # a checkpoint written before the field existed
     assert mujoco_exp.resumable(old, key(cfg)) and not mujoco_exp.resumable(old, key(replace(cfg, initial_start_fraction=0.5)))
+    flat = key(cfg)                                       # a checkpoint written before the config held its fit
+    fit = flat["config"].pop("fit")
+    flat["config"] |= {"ensemble_epochs": fit["epochs"], "ensemble_lr": fit["lr"]}
+    assert mujoco_exp.resumable(flat, key(cfg))
+    assert not mujoco_exp.resumable(flat, key(replace(cfg, fit=replace(cfg.fit, epochs=fit["epochs"] + 1))))
+    assert not mujoco_exp.resumable({**flat, "config": {**flat["config"], "gone": 1}}, key(cfg))   # a field no longer there
 
 
 def test_model_exploitation_diagnostic_follows_the_simulator_and_each_member(fake_hopper_data, tmp_path):

@@ -22,7 +22,8 @@ from ..data import mujoco as mujoco_data
 from ..engine.bc import BCConfig, behaviour_cloning
 from ..checks import integer, number_in, one_of
 from ..envs.mujoco import action_bounds, get_task, make, reward_fn, termination_fn
-from ..io import (MAX_ROWS, FileCheckError, file_lock, load_state_checked, load_torch, read_json, write_json_atomic)
+from ..io import (MAX_ROWS, FileCheckError, config_from_dict, file_lock, load_state_checked, load_torch, read_json,
+                  write_json_atomic)
 from ..engine.milo import Milo, MiloConfig
 from ..engine.mmd import RFF_KINDS, check_lambda
 from ..models.ensemble import DynamicsEnsemble, EnsembleFitConfig, fit_ensemble, load_ensemble, save_ensemble
@@ -65,8 +66,8 @@ class ReproConfig:
     """If > 0: use this many whole expert trajectories instead of n_expert pairs."""
     ensemble_members: int = 4
     ensemble_hidden: tuple = (1024, 1024)
-    ensemble_epochs: int = 300
-    ensemble_lr: float = 5e-5
+    fit: EnsembleFitConfig = field(default_factory=EnsembleFitConfig)
+    """The ensemble's fit (the paper's: 300 passes at lr 5e-5); its ``split_seed`` is each seed's."""
     iterations: int = 300
     """MILO iterations (one NPG step each)."""
     samples_per_iter: int = 40_000
@@ -134,14 +135,14 @@ def config_for(task: str, preset: str | None = None) -> ReproConfig:
     spec = get_task(task)
     base = ReproConfig(n_expert=100 if spec.name == "Humanoid" else 500)
     if p == "smoke":
-        return replace(base, ensemble_hidden=(64, 64), ensemble_epochs=3, ensemble_lr=1e-3, iterations=3,
+        return replace(base, ensemble_hidden=(64, 64), fit=replace(base.fit, epochs=3, lr=1e-3), iterations=3,
                        samples_per_iter=4_000, bc_epochs=20, eval_every=3,
                        valuedice=ValueDiceConfig(iterations=200))
     if p == "cpu":   # one (task, seed) on one core of this 2-core machine: ensemble ~15 min, MILO ~3-8 min;
         # a third (Hopper) or two thirds (HalfCheetah, Walker2d: their curves still rise at 100) of the
         # paper's 300 iterations, so the authors' code's KL bound 0.05 (the paper: 0.01)
         its = CPU_ITERATIONS.get(spec.name, 100)
-        return replace(base, ensemble_hidden=(512, 512), ensemble_epochs=15, ensemble_lr=1e-3, iterations=its,
+        return replace(base, ensemble_hidden=(512, 512), fit=replace(base.fit, epochs=15, lr=1e-3), iterations=its,
                        samples_per_iter=20_000, npg=replace(base.npg, max_kl=0.05))
     return replace(base, fill_samples=True)    # the paper's batch counts model steps, as the authors' sampler
 
@@ -266,8 +267,10 @@ class Variant:
             cfg = replace(cfg, initial_start_fraction=float(self.reset_starts))
             parts.append(f"reset_starts{self.reset_starts:g}")
         # the integer budgets: (config field, value asked, folder prefix)
-        for name, value, prefix in (("ensemble_epochs", self.ensemble_epochs, "ensemble_epochs"),
-                                    ("iterations", self.iterations, "iterations"),
+        if self.ensemble_epochs is not None and self.ensemble_epochs != base.fit.epochs:
+            cfg = replace(cfg, fit=replace(cfg.fit, epochs=int(self.ensemble_epochs)))
+            parts.append(f"ensemble_epochs{self.ensemble_epochs}")
+        for name, value, prefix in (("iterations", self.iterations, "iterations"),
                                     ("samples_per_iter", self.samples_per_iter, "samples")):
             if value is not None and value != getattr(base, name):
                 cfg = replace(cfg, **{name: int(value)})
@@ -387,7 +390,7 @@ def ensemble_identity(task: str, cfg: ReproConfig, seed: int) -> dict:
     :func:`prepare` holds them (with the data's size and digests), and a sweep groups its cells
     onto one fit by them (``reproduce.plan_run``)."""
     spec = get_task(task)
-    fit = EnsembleFitConfig(epochs=cfg.ensemble_epochs, lr=cfg.ensemble_lr, split_seed=seed)
+    fit = replace(cfg.fit, split_seed=seed)
     return {"task": spec.name, "level": main_offline(spec.name) if cfg.offline == "main" else cfg.offline,
             "seed": seed, "members": cfg.ensemble_members, "hidden": list(cfg.ensemble_hidden), "fit": asdict(fit)}
 
@@ -592,15 +595,34 @@ def run_bc(prep: Prepared, cfg: ReproConfig, seed: int, data: str) -> dict:
             "final": ev, "bc_losses": losses[-1:], "policy": pol}
 
 
+LEGACY_FIT_FIELDS = {"ensemble_epochs": "epochs", "ensemble_lr": "lr"}
+"""The fit's settings a ReproConfig held itself before it held an EnsembleFitConfig."""
+
+
+def stored_config(data: dict) -> ReproConfig:
+    """The ReproConfig a result file's or run key's ``config`` holds: the nested form, or the flat one
+    written before the config held its fit (``ensemble_epochs``, ``ensemble_lr``); a field added
+    after the file was written takes its default, and a key that names no field is refused."""
+    data = dict(data)
+    legacy = {new: data.pop(old) for old, new in LEGACY_FIT_FIELDS.items() if old in data}
+    if legacy:
+        if "fit" in data:
+            raise ValueError(f"config holds both 'fit' and the flat {sorted(LEGACY_FIT_FIELDS)}")
+        data["fit"] = asdict(replace(ReproConfig().fit, **legacy))
+    return config_from_dict(ReproConfig, data, "ReproConfig")
+
+
 def resumable(old: dict, new: dict) -> bool:
     """Whether a MILO checkpoint written under run key ``old`` may continue under ``new``: the same
     data and configuration, except that the iteration count may grow (the loop never reads it, so
-    resuming a finished shorter run equals one longer run; tested) and that a ReproConfig field
-    added after ``old`` was written counts as its default."""
-    defaults = json.loads(json.dumps(asdict(ReproConfig())))
-    old_cfg, new_cfg = dict(old["config"]), dict(new["config"])
+    resuming a finished shorter run equals one longer run; tested). Both configs are read by
+    :func:`stored_config`, so a field added after ``old`` was written counts as its default."""
+    as_json = lambda c: json.loads(json.dumps(asdict(stored_config(c))))
+    try:
+        old_cfg, new_cfg = as_json(old["config"]), as_json(new["config"])
+    except ValueError:      # a field this version no longer has: another configuration
+        return False
     n_old, n_new = old_cfg.pop("iterations"), new_cfg.pop("iterations")
-    new_cfg = {k: v for k, v in new_cfg.items() if k in old_cfg or v != defaults.get(k)}
     return n_old <= n_new and {**old, "config": old_cfg} == {**new, "config": new_cfg}
 
 

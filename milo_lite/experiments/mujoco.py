@@ -237,7 +237,8 @@ class Variant:
         number_in(self.cg_damping, "cg_damping", 0.0, 1.0, none_ok=True)
         integer(self.n_expert, "n_expert", 1, MAX_ROWS, none_ok=True)
         integer(self.expert_trajectories, "expert_trajectories", 0, mujoco_data.MAX_EXPERT_EPISODES)
-        for name, value, hi in (("ensemble_epochs", self.ensemble_epochs, 100_000), ("iterations", self.iterations, 1_000_000),
+        for name, value, hi in (("ensemble_epochs", self.ensemble_epochs, 100_000),
+                                ("iterations", self.iterations, 1_000_000),
                                 ("samples_per_iter", self.samples_per_iter, MAX_SAMPLES_PER_ITER)):
             integer(value, name, 1, hi, none_ok=True)
         if self.max_kl is not None and self.max_kl != cfg.npg.max_kl:
@@ -263,7 +264,8 @@ class Variant:
             parts.append(f"cg_damping{self.cg_damping:g}")
         if self.reset_starts is not None and self.reset_starts != base.initial_start_fraction:
             if not 0 <= self.reset_starts <= 1 - 0.2:
-                raise ValueError(f"reset_starts must lie in [0, 0.8] (0.2 start from expert states), got {self.reset_starts}")
+                raise ValueError("reset_starts must lie in [0, 0.8] (0.2 start from expert states), "
+                                 f"got {self.reset_starts}")
             cfg = replace(cfg, initial_start_fraction=float(self.reset_starts))
             parts.append(f"reset_starts{self.reset_starts:g}")
         # the integer budgets: (config field, value asked, folder prefix)

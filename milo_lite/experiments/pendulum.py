@@ -221,7 +221,8 @@ def _seed_runs(cfg: PendulumMiloConfig, seed: int, arm: str | None = None, prep:
     prep = prepare(cfg, seed) if prep is None else prep
     r = {}
     if in_arm(arm, "milo"):
-        r = {"bc_expert": run_bc(prep, cfg, seed, "expert"), "bc_offline_expert": run_bc(prep, cfg, seed, "offline_expert")}
+        r = {"bc_expert": run_bc(prep, cfg, seed, "expert"),
+             "bc_offline_expert": run_bc(prep, cfg, seed, "offline_expert")}
     for key, pen in (("milo", True), ("milo_no_penalty", False)):
         if in_arm(arm, key):
             r[key] = [h["true_return"] for h in run_milo(prep, cfg, seed, pen)]
